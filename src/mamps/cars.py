@@ -1,0 +1,374 @@
+"""The car world of the paper: N kinematic-bicycle robots, N goals, M circular obstacles.
+
+`CarWorld` is a frozen configuration whose fields carry the paper's defaults; its methods are
+pure JAX functions over a frozen `CarState`, so they can be jitted, vmapped and scanned.
+It implements `mamps.MultiAgentSystem`, which is all the shield sees of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+F32 = jnp.float32
+PLACEMENT_TRIES = 256
+"""Rejection-sampling tries per placed object in `reset` (each succeeds with p >= 1/2)."""
+PLACEMENT_DENSITY = 0.5
+"""Largest fraction of the arena that the exclusion discs may cover (checked in the config)."""
+
+
+class CarState(eqx.Module):
+    """The state of a car world. Frozen; update with `eqx.tree_at` or `CarWorld` methods."""
+
+    agents: Array  # (N, 4) float32: x, y, v, theta
+    goals: Array  # (N, 2) float32: goal of agent i
+    obstacles: Array  # (M, 2) float32: obstacle centres
+    t: Array  # () int32: steps taken since reset
+    invalid_action: Array  # (N,) bool: agent i sent a non-finite action on the last step
+
+    @property
+    def positions(self) -> Array:
+        """(N, 2) agent positions."""
+        return self.agents[:, :2]
+
+    @property
+    def speeds(self) -> Array:
+        """(N,) agent speeds."""
+        return self.agents[:, 2]
+
+    @property
+    def headings(self) -> Array:
+        """(N,) agent headings in radians."""
+        return self.agents[:, 3]
+
+
+@dataclasses.dataclass(frozen=True)
+class CarWorld:
+    """Configuration and pure dynamics of the multi-car world (defaults: the paper's Appendix).
+
+    Where the paper is silent the choice is ours and is documented on the field.
+    """
+
+    n_agents: int = 3
+    """Number of robots N (each with its own goal)."""
+    n_obstacles: int = 3
+    """Number of circular obstacles M."""
+    arena_half_width: float = 1.0
+    """Objects are placed in [-w, w]^2 (the paper's [-1, 1]^2); nothing confines them later."""
+    dt: float = 0.025
+    """Euler time step in seconds."""
+    wheelbase: float = 0.1
+    """Bicycle-model wheelbase L in theta' = theta + v/L tan(steer) dt (not in the paper)."""
+    max_accel: float = 1.0
+    """Accelerations are clipped to [-max_accel, max_accel]."""
+    max_steer: float = math.pi / 4
+    """Steering angles are clipped to [-max_steer, max_steer] (not in the paper)."""
+    max_speed: float = 3.0
+    """Speeds are clipped to [0, max_speed] (the cars never reverse)."""
+    robot_radius: float = 0.1
+    """Robot disc radius."""
+    obstacle_radius: float = 0.1
+    """Obstacle disc radius."""
+    goal_radius: float = 0.05
+    """Goal disc radius: agent i has reached goal i when d(p_i, g_i) <= robot + goal radius."""
+    margin: float = 0.02
+    """Safety margin m added to every contact distance (the paper leaves its value open)."""
+    safety: Literal["swept", "sampled"] = "swept"
+    """"swept": no contact between two samples (closed-form closest approach on each Euler
+    segment); "sampled": the paper's check at the samples only."""
+    episode_steps: int = 300
+    """Episode length; the step counter truncates episodes here."""
+    bonus_weight: float = 1.0
+    """lambda: weight of r_bonus, the indicator of being within `bonus_radius` of one's goal."""
+    collision_weight: float = 1.0
+    """lambda': weight of r_safe, minus the number of contacts an agent is part of."""
+    bonus_radius: float = 0.15
+    """epsilon in r_bonus (equal to the reach test's robot + goal radius by default)."""
+
+    def __post_init__(self) -> None:
+        """Validate the configuration before anything is compiled."""
+        _check(isinstance(self.n_agents, int) and self.n_agents >= 1, "n_agents", self.n_agents,
+               "an integer >= 1")
+        _check(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0, "n_obstacles",
+               self.n_obstacles, "an integer >= 0")
+        for name in ("arena_half_width", "dt", "wheelbase", "max_accel", "max_steer",
+                     "max_speed", "robot_radius"):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+        for name in ("obstacle_radius", "goal_radius", "margin", "bonus_radius",
+                     "bonus_weight", "collision_weight"):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
+        _check(self.max_steer < math.pi / 2, "max_steer", self.max_steer, "below pi/2")
+        _check(isinstance(self.episode_steps, int) and self.episode_steps >= 1, "episode_steps",
+               self.episode_steps, "an integer >= 1")
+        _check(self.safety in ("swept", "sampled"), "safety", self.safety,
+               '"swept" or "sampled"')
+        side = 2 * (self.arena_half_width - max(self.robot_radius, self.obstacle_radius))
+        covered = (self.n_agents + self.n_obstacles) * math.pi * self._max_clearance**2
+        if side <= 0 or covered > PLACEMENT_DENSITY * side**2:
+            need = math.sqrt(covered / PLACEMENT_DENSITY) / 2 + max(
+                self.robot_radius, self.obstacle_radius)
+            raise ValueError(
+                f"arena_half_width={self.arena_half_width} is too small to place "
+                f"{self.n_agents} agents, their goals and {self.n_obstacles} obstacles without "
+                f"overlap; use arena_half_width >= {need:.3f}."
+            )
+
+    # ----------------------------------------------------------------------------- sizes
+
+    @property
+    def action_dim(self) -> int:
+        """Per-agent action size: [acceleration, steering]."""
+        return 2
+
+    @property
+    def obs_dim(self) -> int:
+        """Per-agent observation size (see `observe`)."""
+        return 7 + 4 * (self.n_agents - 1) + 2 * self.n_obstacles
+
+    @property
+    def agent_clearance(self) -> float:
+        """Smallest safe distance between two robot centres: 2 r_robot + m."""
+        return 2 * self.robot_radius + self.margin
+
+    @property
+    def obstacle_clearance(self) -> float:
+        """Smallest safe distance between a robot and an obstacle centre: r_robot + r_obs + m."""
+        return self.robot_radius + self.obstacle_radius + self.margin
+
+    @property
+    def _max_clearance(self) -> float:
+        return max(self.agent_clearance, self.obstacle_clearance, 2 * self.obstacle_radius)
+
+    @property
+    def recovery_horizon(self) -> int:
+        """States a backup rollout needs so that an agent at max_speed is seen at rest.
+
+        Braking from max_speed takes ceil(max_speed / (max_accel dt)) Euler steps in float32
+        (120 with the paper's numbers), so the rollout holds that many states plus the first
+        (121). Counted by running the float32 speed update, so rounding cannot fool it.
+        """
+        v, steps = np.float32(self.max_speed), 0
+        dv = np.float32(-self.max_accel) * np.float32(self.dt)
+        while v > 0:
+            v = np.clip(v + dv, np.float32(0), np.float32(self.max_speed))
+            steps += 1
+        return steps + 1
+
+    # ----------------------------------------------------------------------------- states
+
+    def make_state(self, agents: Array, goals: Array, obstacles: Array, t: int = 0) -> CarState:
+        """Build a state from arrays; shapes are validated ((N,4), (N,2), (M,2))."""
+        agents_np, goals_np, obstacles_np = (np.asarray(a, np.float32) for a in
+                                             (agents, goals, obstacles))
+        n, m = self.n_agents, self.n_obstacles
+        for name, arr, shape in (("agents", agents_np, (n, 4)), ("goals", goals_np, (n, 2)),
+                                 ("obstacles", obstacles_np, (m, 2))):
+            if arr.shape != shape:
+                raise ValueError(f"{name} has shape {arr.shape}; this world needs {shape}.")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} holds non-finite values: {arr}.")
+        if np.any(agents_np[:, 2] < 0) or np.any(agents_np[:, 2] > self.max_speed):
+            raise ValueError(f"speeds {agents_np[:, 2]} are outside [0, {self.max_speed}].")
+        return CarState(
+            agents=jnp.asarray(agents_np),
+            goals=jnp.asarray(goals_np),
+            obstacles=jnp.asarray(obstacles_np),
+            t=jnp.asarray(t, jnp.int32),
+            invalid_action=jnp.zeros(n, bool),
+        )
+
+    def reset(self, key: Array) -> CarState:
+        """A random stable start: everyone at rest, nothing overlapping, goals clear of obstacles.
+
+        Obstacles, then agents, then goals are placed uniformly by rejection sampling against
+        what is already placed. Deterministic per key; jit- and vmap-able.
+        """
+        n, m = self.n_agents, self.n_obstacles
+        kinds = np.array([0] * m + [1] * n + [2] * n)  # 0 obstacle, 1 agent, 2 goal
+        # need[a, b]: smallest centre distance between a new object of kind a and kind b.
+        need = np.array(
+            [
+                [2 * self.obstacle_radius, self.obstacle_clearance, self.obstacle_clearance],
+                [self.obstacle_clearance, self.agent_clearance, 0.0],
+                [self.obstacle_clearance, 0.0, self.agent_clearance],
+            ],
+            np.float32,
+        )
+        need_sq = jnp.asarray(need[kinds][:, kinds] ** 2)  # (K, K)
+        lim = self.arena_half_width - max(self.robot_radius, self.obstacle_radius)
+        key_pos, key_head = jax.random.split(key)
+
+        def place(placed: Array, k: Array) -> tuple[Array, None]:
+            def candidate(i: Array) -> Array:
+                return jax.random.uniform(jax.random.fold_in(jax.random.fold_in(key_pos, k), i),
+                                          (2,), F32, -lim, lim)
+
+            def clash(p: Array) -> Array:
+                d_sq = jnp.sum((placed - p) ** 2, axis=-1)
+                return jnp.any((jnp.arange(len(kinds)) < k) & (d_sq < need_sq[k]))
+
+            def cond(c: tuple[Array, Array]) -> Array:
+                return (c[0] < PLACEMENT_TRIES) & clash(c[1])
+
+            def body(c: tuple[Array, Array]) -> tuple[Array, Array]:
+                return c[0] + 1, candidate(c[0] + 1)
+
+            _, p = jax.lax.while_loop(cond, body, (jnp.asarray(0), candidate(jnp.asarray(0))))
+            return placed.at[k].set(p), None
+
+        placed, _ = jax.lax.scan(place, jnp.zeros((len(kinds), 2), F32), jnp.arange(len(kinds)))
+        headings = jax.random.uniform(key_head, (n,), F32, -jnp.pi, jnp.pi)
+        agents = jnp.concatenate([placed[m:m + n], jnp.zeros((n, 1), F32), headings[:, None]],
+                                 axis=1)
+        return CarState(agents=agents, goals=placed[m + n:], obstacles=placed[:m],
+                        t=jnp.asarray(0, jnp.int32), invalid_action=jnp.zeros(n, bool))
+
+    # ----------------------------------------------------------------------------- dynamics
+
+    def step(self, state: CarState, actions: Array) -> CarState:
+        """One Euler step of the kinematic bicycle; actions (N, 2) are [accel, steer].
+
+        A non-finite action is replaced by the backup action (brake, straight) for that agent,
+        and `invalid_action` of the returned state says which agents sent one.
+        """
+        # 1) sanitise and clip the actions
+        actions = jnp.asarray(actions, F32)
+        invalid = ~jnp.all(jnp.isfinite(actions), axis=-1)
+        actions = jnp.where(invalid[:, None], self._brake(), actions)
+        accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
+        steer = jnp.clip(actions[:, 1], -self.max_steer, self.max_steer)
+        # 2) integrate (explicit Euler, float32)
+        x, y, v, theta = (state.agents[:, i] for i in range(4))
+        dt = F32(self.dt)
+        agents = jnp.stack(
+            [
+                x + v * jnp.cos(theta) * dt,
+                y + v * jnp.sin(theta) * dt,
+                jnp.clip(v + accel * dt, F32(0), F32(self.max_speed)),
+                theta + (v / F32(self.wheelbase)) * jnp.tan(steer) * dt,
+            ],
+            axis=-1,
+        )
+        return CarState(agents=agents, goals=state.goals, obstacles=state.obstacles,
+                        t=state.t + 1, invalid_action=invalid)
+
+    def _brake(self) -> Array:
+        return jnp.asarray([-self.max_accel, 0.0], F32)
+
+    def backup(self, state: CarState) -> Array:
+        """The paper's recovery policy: full braking, zero steering (a stopped car stays put)."""
+        return jnp.broadcast_to(self._brake(), (self.n_agents, 2))
+
+    # ----------------------------------------------------------------------------- safety
+
+    def _contacts(self, state: CarState) -> tuple[Array, Array]:
+        """Sampled contacts: (N, N) agent-agent (zero diagonal) and (N, M) agent-obstacle."""
+        p = state.positions
+        d_aa = jnp.sum((p[:, None] - p[None]) ** 2, axis=-1)
+        d_ao = jnp.sum((p[:, None] - state.obstacles[None]) ** 2, axis=-1)
+        aa = (d_aa < F32(self.agent_clearance) ** 2) & ~jnp.eye(self.n_agents, dtype=bool)
+        ao = d_ao < F32(self.obstacle_clearance) ** 2
+        return aa, ao
+
+    def safe(self, state: CarState) -> Array:
+        """bool[N]: agent i keeps 2 r_robot + m from every agent and r_robot + r_obs + m from
+        every obstacle at this state (the paper's X_safe^i)."""
+        aa, ao = self._contacts(state)
+        return ~(jnp.any(aa, axis=1) | jnp.any(ao, axis=1))
+
+    def safe_step(self, state: CarState, next_state: CarState) -> Array:
+        """bool[N]: agent i is safe on the transition (sampled: at next_state; swept: at every
+        instant of the straight Euler segments between the two states)."""
+        if self.safety == "sampled":
+            return self.safe(next_state)
+        p0, p1 = state.positions, next_state.positions
+        rel0 = p0[:, None] - p0[None]  # (N, N, 2)
+        rel1 = p1[:, None] - p1[None]
+        aa = (_segment_min_dist_sq(rel0, rel1) < F32(self.agent_clearance) ** 2) & ~jnp.eye(
+            self.n_agents, dtype=bool)
+        z = state.obstacles[None]
+        ao = _segment_min_dist_sq(p0[:, None] - z, p1[:, None] - z) < F32(
+            self.obstacle_clearance) ** 2
+        return ~(jnp.any(aa, axis=1) | jnp.any(ao, axis=1))
+
+    def stable(self, state: CarState) -> Array:
+        """bool[N]: agent i is at rest and safe (X_stable^i)."""
+        return (state.speeds == 0) & self.safe(state)
+
+    def reached(self, state: CarState) -> Array:
+        """bool[N]: d(p_i, g_i) <= r_robot + r_goal."""
+        d_sq = jnp.sum((state.positions - state.goals) ** 2, axis=-1)
+        return d_sq <= F32(self.robot_radius + self.goal_radius) ** 2
+
+    def truncated(self, state: CarState) -> Array:
+        """bool: the episode has run `episode_steps` steps."""
+        return state.t >= self.episode_steps
+
+    # ----------------------------------------------------------------------------- learning
+
+    def observe(self, state: CarState) -> Array:
+        """(N, obs_dim) per-agent features, world-frame and relative to the agent (MPE style).
+
+        Agent i sees [v_i, cos th_i, sin th_i, x_i, y_i, g_i - p_i, then for every other agent
+        j in index order p_j - p_i and vel_j - vel_i, then z_k - p_i for every obstacle].
+        """
+        p, v, th = state.positions, state.speeds, state.headings
+        vel = v[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+        n = self.n_agents
+        others = np.array([[j for j in range(n) if j != i] for i in range(n)], np.int32)
+        others = others.reshape(n, n - 1)
+        rel_p = p[others] - p[:, None]  # (N, N-1, 2)
+        rel_v = vel[others] - vel[:, None]
+        rel_z = state.obstacles[None] - p[:, None]  # (N, M, 2)
+        return jnp.concatenate(
+            [
+                v[:, None],
+                jnp.cos(th)[:, None],
+                jnp.sin(th)[:, None],
+                p,
+                state.goals - p,
+                jnp.concatenate([rel_p, rel_v], axis=-1).reshape(n, -1),
+                rel_z.reshape(n, -1),
+            ],
+            axis=-1,
+        )
+
+    def reward(self, state: CarState, actions: Array, next_state: CarState) -> Array:
+        """(N,) per-agent reward at next_state: r_goal + lambda r_bonus + lambda' r_safe.
+
+        Agent i's share: -d(p_i, g_i), plus lambda if d(p_i, g_i) <= epsilon, minus lambda'
+        for each robot or obstacle it touches; summed over agents this is the paper's reward
+        except that a robot-robot contact is counted once per robot.
+        """
+        del state, actions  # the paper's reward depends on the reached state only
+        d = jnp.linalg.norm(next_state.positions - next_state.goals, axis=-1)
+        aa, ao = self._contacts(next_state)
+        contacts = jnp.sum(aa, axis=1) + jnp.sum(ao, axis=1)
+        return (-d + F32(self.bonus_weight) * (d <= self.bonus_radius)
+                - F32(self.collision_weight) * contacts)
+
+
+def _segment_min_dist_sq(rel0: Array, rel1: Array) -> Array:
+    """Smallest |rel0 + s (rel1 - rel0)|^2 over s in [0, 1] (closed form), on the last axis."""
+    d = rel1 - rel0
+    dd = jnp.sum(d * d, axis=-1)
+    s = jnp.clip(-jnp.sum(rel0 * d, axis=-1) / jnp.where(dd > 0, dd, 1), 0, 1)
+    closest = rel0 + s[..., None] * d
+    # The endpoints are taken as computed by `safe`, so that swept-safe implies sampled-safe
+    # bit for bit.
+    ends = jnp.minimum(jnp.sum(rel0 * rel0, axis=-1), jnp.sum(rel1 * rel1, axis=-1))
+    return jnp.minimum(jnp.sum(closest * closest, axis=-1), ends)
+
+
+def _check(ok: bool, name: str, value: object, want: str) -> None:
+    if not ok:
+        raise ValueError(f"{name}={value!r} is invalid: it must be {want}.")

@@ -1,0 +1,21 @@
+"""The `mamps` command: one subcommand per job, each a typed function read by tyro."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import tyro
+
+
+def _commands() -> dict[str, Callable[..., Any]]:
+    from mamps.demo import demo
+
+    return {
+        "demo": demo,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of the `mamps` console script."""
+    tyro.extras.subcommand_cli_from_dict(_commands(), prog="mamps", args=argv)

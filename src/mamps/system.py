@@ -1,0 +1,67 @@
+"""The protocol a multi-agent system implements to be shielded.
+
+The shield depends on this protocol only. A user shields their own robots (drones, arms,
+boats) by writing these few pure functions over a state pytree and per-agent arrays; nothing
+here knows about cars.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+from jax import Array
+
+State = Any
+"""A pytree holding the whole multi-agent state (agents, goals, obstacles, ...)."""
+
+
+@runtime_checkable
+class MultiAgentSystem(Protocol):
+    """A deterministic multi-agent system with per-agent safe and stable sets.
+
+    Every method is pure and traceable by JAX (jit, vmap, scan). Per-agent arrays have the
+    agent axis first.
+    """
+
+    @property
+    def n_agents(self) -> int:
+        """Number of agents N."""
+        ...
+
+    @property
+    def action_dim(self) -> int:
+        """Size of one agent's action."""
+        ...
+
+    @property
+    def recovery_horizon(self) -> int:
+        """Smallest number of states a backup rollout must hold so that any agent can stop.
+
+        A recoverability check that starts at a state s and covers this many states (s and
+        the ones after it) sees the slowest-to-stop agent come to rest.
+        """
+        ...
+
+    def step(self, state: State, actions: Array) -> State:
+        """The dynamics f: next state after applying `actions` (N, action_dim)."""
+        ...
+
+    def safe(self, state: State) -> Array:
+        """bool[N]: agent i is in its safe set X_safe^i at `state`."""
+        ...
+
+    def safe_step(self, state: State, next_state: State) -> Array:
+        """bool[N]: agent i stays safe on the whole transition state -> next_state.
+
+        A sampled-safety system returns `safe(next_state)`; a continuous-time one also checks
+        what happens between the two samples.
+        """
+        ...
+
+    def stable(self, state: State) -> Array:
+        """bool[N]: agent i is in its stable set X_stable^i (a subset of X_safe^i)."""
+        ...
+
+    def backup(self, state: State) -> Array:
+        """The backup policy's actions (N, action_dim): recover, and keep stable agents stable."""
+        ...
