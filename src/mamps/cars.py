@@ -242,6 +242,9 @@ class CarWorld:
         """
         # 1) sanitise and clip the actions
         actions = jnp.asarray(actions, F32)
+        if actions.shape != (self.n_agents, self.action_dim):
+            raise ValueError(f"actions has shape {actions.shape}; this world needs "
+                             f"{(self.n_agents, self.action_dim)} (one [accel, steer] per agent).")
         invalid = ~jnp.all(jnp.isfinite(actions), axis=-1)
         actions = jnp.where(invalid[:, None], self._brake(), actions)
         accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
