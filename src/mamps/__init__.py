@@ -1,7 +1,8 @@
 """mamps: provably safe multi-agent RL by multi-agent model predictive shielding, in JAX."""
 
 from mamps.cars import CarState, CarWorld
+from mamps.maddpg.policy import load_policy
 from mamps.system import MultiAgentSystem
 
-__all__ = ["CarState", "CarWorld", "MultiAgentSystem"]
+__all__ = ["CarState", "CarWorld", "MultiAgentSystem", "load_policy"]
 __version__ = "0.1.0"

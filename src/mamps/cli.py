@@ -10,9 +10,11 @@ import tyro
 
 def _commands() -> dict[str, Callable[..., Any]]:
     from mamps.demo import demo
+    from mamps.maddpg.command import train_command
 
     return {
         "demo": demo,
+        "train": train_command,
     }
 
 

@@ -1,0 +1,151 @@
+"""Checkpoint files: one JSON header line, then the equinox-serialised leaves.
+
+The header holds the format name and version, the kind (`train`: the whole resumable
+training state; `policy`: the actors only), the world and trainer configurations, progress
+counters and a SHA-256 of the payload. Every failure to load raises a ValueError that names
+the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any, TypeVar
+
+import equinox as eqx
+
+from mamps.cars import CarWorld
+from mamps.maddpg.config import TrainConfig
+
+FORMAT = "mamps-maddpg"
+VERSION = 1
+KINDS = ("train", "policy")
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class Header:
+    """What a checkpoint says about itself."""
+
+    kind: str
+    """"train" (resumable state) or "policy" (actors only)."""
+    world: dict[str, Any]
+    """dataclasses.asdict of the CarWorld trained on."""
+    train: dict[str, Any]
+    """dataclasses.asdict of the TrainConfig used."""
+    env_steps: int
+    """Environment steps taken when the file was written."""
+    updates: int
+    """Gradient updates taken when the file was written."""
+
+    def world_config(self) -> CarWorld:
+        """The CarWorld of this checkpoint."""
+        return CarWorld(**self.world)
+
+    def train_config(self) -> TrainConfig:
+        """The TrainConfig of this checkpoint."""
+        return TrainConfig(**self.train)
+
+
+def save(path: Path, tree: Any, header: Header) -> Path:
+    """Write `tree` with `header` to `path` atomically (a temporary file, then a rename)."""
+    if header.kind not in KINDS:
+        raise ValueError(f"checkpoint kind {header.kind!r} is not one of {KINDS}.")
+    payload = io.BytesIO()
+    eqx.tree_serialise_leaves(payload, tree)
+    data = payload.getvalue()
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        **dataclasses.asdict(header),
+        "payload_bytes": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+    }
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(json.dumps(meta, sort_keys=True).encode() + b"\n")
+        f.write(data)
+    os.replace(tmp, path)
+    return path
+
+
+def read_header(path: Path) -> tuple[Header, bytes]:
+    """The header and the verified payload of a checkpoint file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist.")
+    raw = path.read_bytes()
+    line, _, data = raw.partition(b"\n")
+    try:
+        meta = json.loads(line)
+        if not isinstance(meta, dict):
+            raise TypeError("header is not a JSON object")
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as err:
+        raise ValueError(
+            f"checkpoint {path} is corrupted or not a mamps checkpoint: its "
+            f"header is unreadable ({err})."
+        ) from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(
+            f"checkpoint {path} is not a {FORMAT} checkpoint (format={meta.get('format')!r})."
+        )
+    if meta.get("version") != VERSION:
+        raise ValueError(
+            f"checkpoint {path} has format version {meta.get('version')!r}; this "
+            f"mamps reads version {VERSION} only."
+        )
+    if len(data) != meta.get("payload_bytes") or hashlib.sha256(data).hexdigest() != meta.get(
+        "sha256"
+    ):
+        raise ValueError(
+            f"checkpoint {path} is corrupted: its payload ({len(data)} bytes) does "
+            f"not match the checksum in its header."
+        )
+    try:
+        header = Header(
+            kind=meta["kind"],
+            world=meta["world"],
+            train=meta["train"],
+            env_steps=int(meta["env_steps"]),
+            updates=int(meta["updates"]),
+        )
+        header.world_config()
+        header.train_config()
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"checkpoint {path} has an invalid header: {err}.") from None
+    if header.kind not in KINDS:
+        raise ValueError(f"checkpoint {path} has unknown kind {header.kind!r}.")
+    return header, data
+
+
+def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[str]:
+    """Readable `name.field: file has X, expected Y` lines for every differing field."""
+    keys = sorted(set(have) | set(want))
+    return [
+        f"{name}.{k}: file has {have.get(k)!r}, expected {want.get(k)!r}"
+        for k in keys
+        if have.get(k) != want.get(k)
+    ]
+
+
+def check_world(path: Path, header: Header, world: CarWorld) -> None:
+    """Raise if the checkpoint was trained on a different world configuration."""
+    diff = differences("world", header.world, dataclasses.asdict(world))
+    if diff:
+        raise ValueError(f"checkpoint {path} is for a different setting: " + "; ".join(diff))
+
+
+def load(path: Path, like: T, header: Header, data: bytes) -> T:
+    """Deserialise a verified payload into the structure of `like`."""
+    try:
+        return eqx.tree_deserialise_leaves(io.BytesIO(data), like)
+    except Exception as err:  # equinox/numpy raise assorted errors on a shape mismatch
+        raise ValueError(
+            f"checkpoint {path} ({header.kind}) does not match the expected "
+            f"network structure: {err}"
+        ) from None

@@ -1,0 +1,51 @@
+"""`mamps train`: the command-line front of the MADDPG trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from mamps.cars import CarWorld
+from mamps.maddpg.config import preset as make_preset
+
+
+def train_command(
+    agents: int,
+    obstacles: int,
+    out: Path,
+    preset: Literal["default", "paper"] = "default",
+    steps: int | None = None,
+    seed: int = 0,
+    resume: bool = False,
+    force: bool = False,
+    eval_episodes: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
+
+    Args:
+        agents: Number of agents N.
+        obstacles: Number of obstacles M.
+        out: Output folder; an existing, non-empty one needs --force or --resume.
+        preset: Trainer preset: "default" (ours, faster) or "paper" (the Appendix's values).
+        steps: Environment steps to train for (default: the preset's total_steps).
+        seed: Seed of the networks, the exploration and the worlds.
+        resume: Continue the run in `out` from its last checkpoint.
+        force: Delete `out` first if it exists.
+        eval_episodes: Held-out episodes per evaluation (default: the preset's).
+        progress: Show the progress bar.
+    """
+    from mamps.maddpg.run import train
+
+    if steps is not None and (not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
+    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
+    overrides: dict[str, int] = {"seed": seed}
+    if steps is not None:
+        overrides["total_steps"] = steps
+    if eval_episodes is not None:
+        overrides["eval_episodes"] = eval_episodes
+    cfg = make_preset(preset, agents, **overrides)
+    state = train(world, cfg, Path(out), resume=resume, force=force, progress=progress)
+    print(f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {out}")
+    return Path(out)

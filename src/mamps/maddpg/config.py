@@ -1,0 +1,141 @@
+"""Trainer configuration: one frozen dataclass, two presets (`paper`, `default`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Literal
+
+PresetName = Literal["default", "paper"]
+PRESETS: tuple[str, ...] = ("default", "paper")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything the MADDPG trainer needs besides the world. Saved as JSON with every run."""
+
+    preset: str = "default"
+    """Name of the preset these values came from (informational)."""
+    hidden_width: int = 128
+    """Units in each hidden layer of the actors and critics."""
+    hidden_layers: int = 2
+    """Hidden layers of the actors and critics (each followed by a ReLU)."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actors."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critics."""
+    gamma: float = 0.99
+    """Discount factor in the critic target y = r + gamma Q'(x', mu'(o'))."""
+    tau: float = 0.01
+    """Soft target update rate: theta' <- tau theta + (1 - tau) theta'."""
+    batch_size: int = 256
+    """Transitions per minibatch of each gradient update."""
+    buffer_size: int = 200_000
+    """Capacity of the replay buffer in joint transitions (one per world step)."""
+    n_envs: int = 16
+    """Worlds stepped in parallel (vmapped) during collection."""
+    rollout_steps: int = 8
+    """Steps each world takes per training iteration (scanned)."""
+    updates_per_iter: int = 16
+    """Gradient updates (critic, then actor, then targets) per training iteration."""
+    noise_std: float = 0.2
+    """Std of the Gaussian exploration noise, as a fraction of each action's range."""
+    warmup_steps: int = 10_000
+    """Environment steps of uniformly random actions before learning starts."""
+    total_steps: int = 1_000_000
+    """Environment steps (summed over the parallel worlds) to train for."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this before entering the critic targets."""
+    eval_every: int = 50_000
+    """Environment steps between held-out evaluations of the unshielded policy."""
+    eval_episodes: int = 64
+    """Held-out episodes per evaluation during training."""
+    checkpoint_every: int = 100_000
+    """Environment steps between resumable checkpoints."""
+    seed: int = 0
+    """Seed of the networks, the exploration and the training worlds."""
+
+    def __post_init__(self) -> None:
+        """Validate every field before anything is compiled."""
+        positive_ints = (
+            "hidden_width",
+            "hidden_layers",
+            "batch_size",
+            "buffer_size",
+            "n_envs",
+            "rollout_steps",
+            "updates_per_iter",
+            "total_steps",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+        )
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
+        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps={self.warmup_steps!r} must be an integer >= 0.")
+        for name in ("actor_lr", "critic_lr", "reward_scale"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} is invalid: it must be a finite number > 0.")
+        if not 0 <= self.noise_std < math.inf:
+            raise ValueError(f"noise_std={self.noise_std!r} must be a finite number >= 0.")
+        if not 0 <= self.gamma < 1:
+            raise ValueError(f"gamma={self.gamma!r} is invalid: it must be in [0, 1).")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau={self.tau!r} is invalid: it must be in (0, 1].")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(
+                f"batch_size={self.batch_size} exceeds buffer_size="
+                f"{self.buffer_size}; use a smaller batch or a larger buffer."
+            )
+        if self.buffer_size < self.steps_per_iter:
+            raise ValueError(
+                f"buffer_size={self.buffer_size} is smaller than one iteration's "
+                f"{self.steps_per_iter} transitions (n_envs * rollout_steps)."
+            )
+
+    @property
+    def steps_per_iter(self) -> int:
+        """Environment steps collected per training iteration."""
+        return self.n_envs * self.rollout_steps
+
+    @property
+    def n_iters(self) -> int:
+        """Training iterations needed to take at least `total_steps` environment steps."""
+        return -(-self.total_steps // self.steps_per_iter)
+
+    def to_json(self) -> dict[str, Any]:
+        """The fields as a JSON-ready dict."""
+        return dataclasses.asdict(self)
+
+
+def preset(name: str, n_agents: int, **overrides: Any) -> TrainConfig:
+    """The named preset for `n_agents` agents, with any field overridden by keyword.
+
+    `paper` holds the Appendix's values (learning rate 1e-3, gamma 0.95, minibatch 1024,
+    8 hidden layers of 128 units for three agents, 10 for four); where the paper is silent
+    (tau, noise, buffer, parallel worlds) it shares `default`'s choices. `default` trains
+    faster on two CPU cores: small networks, gamma 0.99 (a 2.5 s horizon at dt 0.025 rather
+    than 0.5 s), minibatch 256.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}.")
+    if not isinstance(n_agents, int) or n_agents < 1:
+        raise ValueError(f"n_agents={n_agents!r} is invalid: it must be an integer >= 1.")
+    if name == "paper":
+        values: dict[str, Any] = dict(
+            preset="paper",
+            hidden_width=128,
+            hidden_layers=8 if n_agents <= 3 else 10,
+            actor_lr=1e-3,
+            critic_lr=1e-3,
+            gamma=0.95,
+            batch_size=1024,
+        )
+    else:
+        values = dict(preset="default")
+    values.update(overrides)
+    return TrainConfig(**values)

@@ -1,0 +1,83 @@
+"""Trained policies as pure functions, and the policies shipped with the package."""
+
+from __future__ import annotations
+
+import functools
+from importlib import resources
+from pathlib import Path
+
+import equinox as eqx
+import jax
+
+from mamps.cars import CarWorld
+from mamps.maddpg import checkpoint as ckpt
+from mamps.maddpg.evaluation import Policy
+from mamps.maddpg.networks import act, init_actors
+
+POLICY_FILE = "policy.eqx"
+
+
+def setting_name(n_agents: int, n_obstacles: int) -> str:
+    """Folder name of a setting, e.g. "3a3o"."""
+    return f"{n_agents}a{n_obstacles}o"
+
+
+def policy_from_actors(actors: eqx.nn.MLP, world: CarWorld) -> Policy:
+    """The deterministic joint policy of stacked actors: (N, obs_dim) -> (N, 2), jit-able."""
+    return functools.partial(act, actors, world)
+
+
+def save_policy(path: Path, actors: eqx.nn.MLP, header: ckpt.Header) -> Path:
+    """Write the actors alone as a `policy` checkpoint."""
+    return ckpt.save(
+        path,
+        actors,
+        ckpt.Header(
+            kind="policy",
+            world=header.world,
+            train=header.train,
+            env_steps=header.env_steps,
+            updates=header.updates,
+        ),
+    )
+
+
+def load_policy_file(path: Path, world: CarWorld | None = None) -> Policy:
+    """The policy in a `policy` or `train` checkpoint; if `world` is given it must match."""
+    header, data = ckpt.read_header(Path(path))
+    file_world, cfg = header.world_config(), header.train_config()
+    if world is not None:
+        ckpt.check_world(Path(path), header, world)
+    if header.kind == "policy":
+        like = eqx.filter_eval_shape(init_actors, jax.random.PRNGKey(0), file_world, cfg)
+        actors = ckpt.load(Path(path), like, header, data)
+    else:
+        from mamps.maddpg.train import init_state
+
+        state = ckpt.load(
+            Path(path), eqx.filter_eval_shape(init_state, file_world, cfg), header, data
+        )
+        actors = state.nets.actors
+    return policy_from_actors(actors, file_world)
+
+
+def shipped_policy_path(n_agents: int, n_obstacles: int) -> Path:
+    """Where the shipped checkpoint of a setting lives inside the package."""
+    root = resources.files("mamps") / "policies" / setting_name(n_agents, n_obstacles)
+    return Path(str(root)) / POLICY_FILE
+
+
+def load_policy(n_agents: int, n_obstacles: int) -> Policy:
+    """The shipped MADDPG policy for N agents and M obstacles in the default CarWorld.
+
+    Returns a pure, jit-able function `observations (N, obs_dim) -> actions (N, 2)`.
+    """
+    path = shipped_policy_path(n_agents, n_obstacles)
+    if not path.is_file():
+        raise ValueError(
+            f"no shipped policy for {n_agents} agents and {n_obstacles} obstacles "
+            f"({path} is missing); shipped settings: 3a3o, 3a4o, 4a3o, 4a4o. Train "
+            f"one with `mamps train --agents {n_agents} --obstacles {n_obstacles} "
+            f"--out runs/NAME` and use load_policy_file."
+        )
+    return load_policy_file(path, CarWorld(n_agents=n_agents, n_obstacles=n_obstacles))

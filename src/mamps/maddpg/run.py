@@ -1,0 +1,268 @@
+"""A training run on disk: output folder, progress bar, metrics CSV, checkpoints, curve.
+
+Folder layout (`out/`): config.json (world + trainer), metrics.csv, checkpoint.eqx (the
+resumable state, rewritten on a schedule), policy.eqx (the final actors), curve.png, and
+tensorboard/ when tensorboardX is installed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax import Array
+
+from mamps.cars import CarWorld
+from mamps.maddpg import checkpoint as ckpt
+from mamps.maddpg.config import TrainConfig
+from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
+from mamps.maddpg.policy import policy_from_actors, save_policy
+from mamps.maddpg.train import TrainState, init_state, make_iteration
+
+COLUMNS = (
+    "env_steps",
+    "updates",
+    "wall_s",
+    "steps_per_s",
+    "critic_loss",
+    "actor_loss",
+    "q_mean",
+    "train_return",
+    "train_pr_goal",
+    "eval_pr_goal",
+    "eval_pr_safe",
+    "eval_return",
+)
+CHECKPOINT, POLICY, CONFIG, METRICS, CURVE = (
+    "checkpoint.eqx",
+    "policy.eqx",
+    "config.json",
+    "metrics.csv",
+    "curve.png",
+)
+LOG_EVERY = 10_000
+"""Environment steps between rows of training metrics."""
+
+
+def make_evaluator(world: CarWorld) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
+    """A jitted `(actors, keys) -> EvalResult` over held-out episodes."""
+
+    @eqx.filter_jit
+    def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
+        policy = policy_from_actors(actors, world)
+        return jax.vmap(lambda k: rollout_outcomes(world, policy, k))(keys)
+
+    return evaluate
+
+
+def _prepare_out(out: Path, resume: bool, force: bool) -> None:
+    if resume and force:
+        raise ValueError("--resume and --force contradict each other; pass one of them.")
+    if resume:
+        if not (out / CHECKPOINT).is_file():
+            raise ValueError(f"cannot resume: {out / CHECKPOINT} does not exist.")
+        return
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not force:
+            raise ValueError(
+                f"output folder {out} already exists and is not empty; pass "
+                f"--force to overwrite it or --resume to continue its run."
+            )
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _header(world: CarWorld, cfg: TrainConfig, state: TrainState, kind: str) -> ckpt.Header:
+    return ckpt.Header(
+        kind=kind,
+        world=dataclasses.asdict(world),
+        train=cfg.to_json(),
+        env_steps=int(state.env_steps),
+        updates=int(state.updates),
+    )
+
+
+def load_train_state(path: Path, world: CarWorld, cfg: TrainConfig) -> TrainState:
+    """The resumable state in `path`; world and trainer config must match the file's."""
+    header, data = ckpt.read_header(path)
+    if header.kind != "train":
+        raise ValueError(f"checkpoint {path} holds a {header.kind}, not a resumable state.")
+    ckpt.check_world(path, header, world)
+    diff = ckpt.differences("train", header.train, cfg.to_json())
+    diff = [d for d in diff if not d.startswith("train.total_steps")]
+    if diff:
+        raise ValueError(
+            f"checkpoint {path} was written with another trainer config: " + "; ".join(diff)
+        )
+    return ckpt.load(path, eqx.filter_eval_shape(init_state, world, cfg), header, data)
+
+
+class _Log:
+    """Metrics rows to CSV (and TensorBoard if installed)."""
+
+    def __init__(self, out: Path, keep_until: int | None) -> None:
+        path = out / METRICS
+        rows: list[dict[str, str]] = []
+        if keep_until is not None and path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= keep_until]
+        self.file = open(path, "w", newline="")  # noqa: SIM115 - closed by close()
+        self.writer = csv.DictWriter(self.file, fieldnames=COLUMNS)
+        self.writer.writeheader()
+        self.writer.writerows(rows)
+        self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
+        self.tb: Any = None
+        try:
+            from tensorboardX import SummaryWriter  # type: ignore[import-not-found]
+
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:
+            pass
+
+    def row(self, values: dict[str, float]) -> None:
+        self.writer.writerow(
+            {
+                k: ("" if k not in values or not math.isfinite(values[k]) else f"{values[k]:.6g}")
+                for k in COLUMNS
+            }
+        )
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                if k != "env_steps" and math.isfinite(v):
+                    self.tb.add_scalar(k, v, int(values["env_steps"]))
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+class _Window:
+    """Running sums of the iteration metrics between two CSV rows."""
+
+    def __init__(self) -> None:
+        self.losses: list[np.ndarray] = []
+        self.finished = 0
+        self.return_sum = 0.0
+        self.reached_sum = 0.0
+
+    def add(self, m: Any) -> None:
+        if np.isfinite(float(m.critic_loss)):
+            self.losses.append(np.array([m.critic_loss, m.actor_loss, m.q_mean], np.float64))
+        self.finished += int(m.finished)
+        self.return_sum += float(m.return_sum)
+        self.reached_sum += float(m.reached_sum)
+
+    def summary(self) -> dict[str, float]:
+        loss = np.mean(self.losses, axis=0) if self.losses else np.full(3, np.nan)
+        n = self.finished
+        return {
+            "critic_loss": loss[0],
+            "actor_loss": loss[1],
+            "q_mean": loss[2],
+            "train_return": self.return_sum / n if n else math.nan,
+            "train_pr_goal": self.reached_sum / n if n else math.nan,
+        }
+
+
+def train(
+    world: CarWorld,
+    cfg: TrainConfig,
+    out: Path,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool = True,
+) -> TrainState:
+    """Train MADDPG on `world` with `cfg`, writing the run into `out`; returns the final state."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    _prepare_out(out, resume, force)
+    state = load_train_state(out / CHECKPOINT, world, cfg) if resume else init_state(world, cfg)
+    (out / CONFIG).write_text(
+        json.dumps({"world": dataclasses.asdict(world), "train": cfg.to_json()}, indent=2) + "\n"
+    )
+    log = _Log(out, keep_until=int(state.env_steps) if resume else None)
+    iteration, evaluate = make_iteration(world, cfg), make_evaluator(world)
+    keys = eval_keys(cfg.seed, cfg.eval_episodes)
+    steps = int(state.env_steps)
+    next_log, next_eval, next_ckpt = (
+        _next(steps, every) for every in (LOG_EVERY, cfg.eval_every, cfg.checkpoint_every)
+    )
+    window, start, start_steps = _Window(), time.perf_counter(), steps
+    bar = tqdm(
+        total=cfg.total_steps,
+        initial=min(steps, cfg.total_steps),
+        unit="step",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    postfix: dict[str, str] = {}
+    try:
+        while steps < cfg.total_steps:
+            state, metrics = iteration(state)
+            if bool(metrics.non_finite):
+                raise FloatingPointError(
+                    f"training diverged: a loss or a network weight became non-finite at "
+                    f"env step {int(state.env_steps)}; the last good state is "
+                    f"{out / CHECKPOINT} (if written). Try a smaller learning rate."
+                )
+            window.add(metrics)
+            steps = int(state.env_steps)
+            bar.update(cfg.steps_per_iter)
+            last = steps >= cfg.total_steps
+            if steps >= next_log or steps >= next_eval or last:
+                elapsed = time.perf_counter() - start
+                row = {
+                    "env_steps": steps,
+                    "updates": int(state.updates),
+                    "wall_s": log.wall_offset + elapsed,
+                    "steps_per_s": (steps - start_steps) / max(elapsed, 1e-9),
+                    **window.summary(),
+                }
+                if steps >= next_eval or last:
+                    result = evaluate(state.nets.actors, keys)
+                    row.update(
+                        eval_pr_goal=result.pr_goal,
+                        eval_pr_safe=result.pr_safe,
+                        eval_return=result.mean_return,
+                    )
+                    postfix.update(goal=f"{result.pr_goal:.2f}", safe=f"{result.pr_safe:.2f}")
+                    next_eval = _next(steps, cfg.eval_every)
+                log.row(row)
+                postfix.update(sps=f"{row['steps_per_s']:.0f}", ret=f"{row['train_return']:.1f}")
+                bar.set_postfix(postfix)
+                window, next_log = _Window(), _next(steps, LOG_EVERY)
+            if steps >= next_ckpt or last:
+                ckpt.save(out / CHECKPOINT, state, _header(world, cfg, state, "train"))
+                next_ckpt = _next(steps, cfg.checkpoint_every)
+    finally:
+        bar.close()
+        log.close()
+    save_policy(out / POLICY, state.nets.actors, _header(world, cfg, state, "policy"))
+    from mamps.maddpg.plot import plot_curve
+
+    plot_curve(
+        out / METRICS,
+        out / CURVE,
+        title=f"MADDPG ({cfg.preset}), {world.n_agents} agents, {world.n_obstacles} obstacles",
+    )
+    return state
+
+
+def _next(steps: int, every: int) -> int:
+    return (steps // every + 1) * every
