@@ -94,28 +94,53 @@ class CarWorld:
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
-        _check(isinstance(self.n_agents, int) and self.n_agents >= 1, "n_agents", self.n_agents,
-               "an integer >= 1")
-        _check(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0, "n_obstacles",
-               self.n_obstacles, "an integer >= 0")
-        for name in ("arena_half_width", "dt", "wheelbase", "max_accel", "max_steer",
-                     "max_speed", "robot_radius"):
+        _check(
+            isinstance(self.n_agents, int) and self.n_agents >= 1,
+            "n_agents",
+            self.n_agents,
+            "an integer >= 1",
+        )
+        _check(
+            isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+            "n_obstacles",
+            self.n_obstacles,
+            "an integer >= 0",
+        )
+        for name in (
+            "arena_half_width",
+            "dt",
+            "wheelbase",
+            "max_accel",
+            "max_steer",
+            "max_speed",
+            "robot_radius",
+        ):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
-        for name in ("obstacle_radius", "goal_radius", "margin", "bonus_radius",
-                     "bonus_weight", "collision_weight"):
+        for name in (
+            "obstacle_radius",
+            "goal_radius",
+            "margin",
+            "bonus_radius",
+            "bonus_weight",
+            "collision_weight",
+        ):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
         _check(self.max_steer < math.pi / 2, "max_steer", self.max_steer, "below pi/2")
-        _check(isinstance(self.episode_steps, int) and self.episode_steps >= 1, "episode_steps",
-               self.episode_steps, "an integer >= 1")
-        _check(self.safety in ("swept", "sampled"), "safety", self.safety,
-               '"swept" or "sampled"')
+        _check(
+            isinstance(self.episode_steps, int) and self.episode_steps >= 1,
+            "episode_steps",
+            self.episode_steps,
+            "an integer >= 1",
+        )
+        _check(self.safety in ("swept", "sampled"), "safety", self.safety, '"swept" or "sampled"')
         side = 2 * (self.arena_half_width - max(self.robot_radius, self.obstacle_radius))
         covered = (self.n_agents + self.n_obstacles) * math.pi * self._max_clearance**2
         if side <= 0 or covered > PLACEMENT_DENSITY * side**2:
             need = math.sqrt(covered / PLACEMENT_DENSITY) / 2 + max(
-                self.robot_radius, self.obstacle_radius)
+                self.robot_radius, self.obstacle_radius
+            )
             raise ValueError(
                 f"arena_half_width={self.arena_half_width} is too small to place "
                 f"{self.n_agents} agents, their goals and {self.n_obstacles} obstacles without "
@@ -167,11 +192,15 @@ class CarWorld:
 
     def make_state(self, agents: Array, goals: Array, obstacles: Array, t: int = 0) -> CarState:
         """Build a state from arrays; shapes are validated ((N,4), (N,2), (M,2))."""
-        agents_np, goals_np, obstacles_np = (np.asarray(a, np.float32) for a in
-                                             (agents, goals, obstacles))
+        agents_np, goals_np, obstacles_np = (
+            np.asarray(a, np.float32) for a in (agents, goals, obstacles)
+        )
         n, m = self.n_agents, self.n_obstacles
-        for name, arr, shape in (("agents", agents_np, (n, 4)), ("goals", goals_np, (n, 2)),
-                                 ("obstacles", obstacles_np, (m, 2))):
+        for name, arr, shape in (
+            ("agents", agents_np, (n, 4)),
+            ("goals", goals_np, (n, 2)),
+            ("obstacles", obstacles_np, (m, 2)),
+        ):
             if arr.shape != shape:
                 raise ValueError(f"{name} has shape {arr.shape}; this world needs {shape}.")
             if not np.all(np.isfinite(arr)):
@@ -209,8 +238,9 @@ class CarWorld:
 
         def place(placed: Array, k: Array) -> tuple[Array, None]:
             def candidate(i: Array) -> Array:
-                return jax.random.uniform(jax.random.fold_in(jax.random.fold_in(key_pos, k), i),
-                                          (2,), F32, -lim, lim)
+                return jax.random.uniform(
+                    jax.random.fold_in(jax.random.fold_in(key_pos, k), i), (2,), F32, -lim, lim
+                )
 
             def clash(p: Array) -> Array:
                 d_sq = jnp.sum((placed - p) ** 2, axis=-1)
@@ -227,10 +257,16 @@ class CarWorld:
 
         placed, _ = jax.lax.scan(place, jnp.zeros((len(kinds), 2), F32), jnp.arange(len(kinds)))
         headings = jax.random.uniform(key_head, (n,), F32, -jnp.pi, jnp.pi)
-        agents = jnp.concatenate([placed[m:m + n], jnp.zeros((n, 1), F32), headings[:, None]],
-                                 axis=1)
-        return CarState(agents=agents, goals=placed[m + n:], obstacles=placed[:m],
-                        t=jnp.asarray(0, jnp.int32), invalid_action=jnp.zeros(n, bool))
+        agents = jnp.concatenate(
+            [placed[m : m + n], jnp.zeros((n, 1), F32), headings[:, None]], axis=1
+        )
+        return CarState(
+            agents=agents,
+            goals=placed[m + n :],
+            obstacles=placed[:m],
+            t=jnp.asarray(0, jnp.int32),
+            invalid_action=jnp.zeros(n, bool),
+        )
 
     # ----------------------------------------------------------------------------- dynamics
 
@@ -243,8 +279,10 @@ class CarWorld:
         # 1) sanitise and clip the actions
         actions = jnp.asarray(actions, F32)
         if actions.shape != (self.n_agents, self.action_dim):
-            raise ValueError(f"actions has shape {actions.shape}; this world needs "
-                             f"{(self.n_agents, self.action_dim)} (one [accel, steer] per agent).")
+            raise ValueError(
+                f"actions has shape {actions.shape}; this world needs "
+                f"{(self.n_agents, self.action_dim)} (one [accel, steer] per agent)."
+            )
         invalid = ~jnp.all(jnp.isfinite(actions), axis=-1)
         actions = jnp.where(invalid[:, None], self._brake(), actions)
         accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
@@ -261,8 +299,13 @@ class CarWorld:
             ],
             axis=-1,
         )
-        return CarState(agents=agents, goals=state.goals, obstacles=state.obstacles,
-                        t=state.t + 1, invalid_action=invalid)
+        return CarState(
+            agents=agents,
+            goals=state.goals,
+            obstacles=state.obstacles,
+            t=state.t + 1,
+            invalid_action=invalid,
+        )
 
     def _brake(self) -> Array:
         return jnp.asarray([-self.max_accel, 0.0], F32)
@@ -283,24 +326,32 @@ class CarWorld:
         return aa, ao
 
     def safe(self, state: CarState) -> Array:
-        """bool[N]: agent i keeps 2 r_robot + m from every agent and r_robot + r_obs + m from
-        every obstacle at this state (the paper's X_safe^i)."""
+        """bool[N]: agent i is clear of every robot and obstacle at this state (X_safe^i).
+
+        Clear means d(p_i, p_j) >= 2 r_robot + m and d(p_i, z_k) >= r_robot + r_obs + m.
+        """
         aa, ao = self._contacts(state)
         return ~(jnp.any(aa, axis=1) | jnp.any(ao, axis=1))
 
     def safe_step(self, state: CarState, next_state: CarState) -> Array:
-        """bool[N]: agent i is safe on the transition (sampled: at next_state; swept: at every
-        instant of the straight Euler segments between the two states)."""
+        """bool[N]: agent i is safe on the transition from state to next_state.
+
+        Sampled: safe at next_state. Swept: safe at every instant of the straight,
+        constant-velocity Euler segments between the two states (closed-form closest approach).
+        """
         if self.safety == "sampled":
             return self.safe(next_state)
         p0, p1 = state.positions, next_state.positions
         rel0 = p0[:, None] - p0[None]  # (N, N, 2)
         rel1 = p1[:, None] - p1[None]
         aa = (_segment_min_dist_sq(rel0, rel1) < F32(self.agent_clearance) ** 2) & ~jnp.eye(
-            self.n_agents, dtype=bool)
+            self.n_agents, dtype=bool
+        )
         z = state.obstacles[None]
-        ao = _segment_min_dist_sq(p0[:, None] - z, p1[:, None] - z) < F32(
-            self.obstacle_clearance) ** 2
+        ao = (
+            _segment_min_dist_sq(p0[:, None] - z, p1[:, None] - z)
+            < F32(self.obstacle_clearance) ** 2
+        )
         return ~(jnp.any(aa, axis=1) | jnp.any(ao, axis=1))
 
     def stable(self, state: CarState) -> Array:
@@ -356,8 +407,11 @@ class CarWorld:
         d = jnp.linalg.norm(next_state.positions - next_state.goals, axis=-1)
         aa, ao = self._contacts(next_state)
         contacts = jnp.sum(aa, axis=1) + jnp.sum(ao, axis=1)
-        return (-d + F32(self.bonus_weight) * (d <= self.bonus_radius)
-                - F32(self.collision_weight) * contacts)
+        return (
+            -d
+            + F32(self.bonus_weight) * (d <= self.bonus_radius)
+            - F32(self.collision_weight) * contacts
+        )
 
 
 def _segment_min_dist_sq(rel0: Array, rel1: Array) -> Array:

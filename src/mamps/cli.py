@@ -10,10 +10,13 @@ import tyro
 
 def _commands() -> dict[str, Callable[..., Any]]:
     from mamps.demo import demo
+    from mamps.experiments import evaluate_command, reproduce_command
     from mamps.maddpg.command import train_command
 
     return {
         "demo": demo,
+        "evaluate": evaluate_command,
+        "reproduce": reproduce_command,
         "train": train_command,
     }
 

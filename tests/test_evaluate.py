@@ -1,0 +1,191 @@
+"""Evaluation: metrics against hand counts, paired episodes, trajectories, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mamps.cars import CarState, CarWorld
+from mamps.evaluate import Episode, StepRecord, episode_rows, summarize, wilson_interval
+from mamps.experiments import (
+    evaluate_command,
+    evaluate_setting,
+    parse_methods,
+)
+
+
+def _hand_episodes() -> Episode:
+    """Two episodes, two agents, three steps, with known outcomes."""
+    e, t, n = 2, 3, 2
+    safe = np.ones((e, t, n), bool)
+    safe[0, 1, 1] = False  # episode 0: agent 1 touches something at step 1
+    safe_sampled = safe.copy()
+    safe_sampled[0, 1, 1] = True  # ... between two samples only
+    reached = np.zeros((e, t, n), bool)
+    reached[1, 2, 0] = True  # episode 1: agent 0 reaches its goal at the end
+    reached[1, 0, 1] = True  # ... agent 1 passes over its goal early
+    use_learned = np.ones((e, t, n), bool)
+    use_learned[0, :, 0] = False  # episode 0: agent 0 on the backup for 3 steps
+    reward = np.arange(e * t * n, dtype=np.float32).reshape(e, t, n)
+    steps = StepRecord(
+        agents=np.zeros((e, t, n, 4), np.float32),
+        actions=np.zeros((e, t, n, 2), np.float32),
+        use_learned=use_learned,
+        safe=safe,
+        safe_sampled=safe_sampled,
+        reached=reached,
+        reward=reward,
+        iterations=np.array([[1, 2, 1], [1, 1, 1]], np.int32),
+        certified=np.array([[True, True, False], [True, True, True]]),
+    )
+    start = CarState(
+        agents=np.zeros((e, n, 4), np.float32),
+        goals=np.zeros((e, n, 2)),
+        obstacles=np.zeros((e, 1, 2)),
+        t=np.zeros(e, np.int32),
+        invalid_action=np.zeros((e, n), bool),
+    )
+    return Episode(
+        start=start,
+        start_safe=np.ones((e, n), bool),
+        start_reached=np.zeros((e, n), bool),
+        steps=steps,
+    )
+
+
+def test_metrics_match_hand_counts():
+    rows = episode_rows(_hand_episodes())
+    assert [r["agents_safe"] for r in rows] == [1, 2]
+    assert [r["agents_safe_sampled"] for r in rows] == [2, 2]
+    assert [r["agents_reached"] for r in rows] == [0, 2]
+    assert [r["backup_steps"] for r in rows] == [3, 0]
+    s = summarize(rows)
+    assert s["pr_safe"] == pytest.approx(3 / 4)
+    assert s["pr_safe_sampled"] == pytest.approx(1.0)
+    assert s["pr_goal"] == pytest.approx(2 / 4)
+    assert s["backup_fraction"] == pytest.approx(3 / 12)
+    assert s["mean_iterations"] == pytest.approx(7 / 6)
+    assert s["certified_fraction"] == pytest.approx(5 / 6)
+    total = np.arange(12).sum()
+    assert s["mean_return"] == pytest.approx(total / 2)
+    lo, hi = s["pr_safe_ci"]
+    assert lo < 0.75 < hi
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson_interval(0, 0)
+
+
+def test_bad_methods_and_policy_raise():
+    with pytest.raises(ValueError, match="unknown"):
+        parse_methods("none,bogus")
+    with pytest.raises(ValueError, match="policy"):
+        evaluate_setting(CarWorld(2, 1), "bogus", ["none"], 2, 0, latency=False)
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate_setting(CarWorld(2, 1), "goal", ["none"], 0, 0, latency=False)
+
+
+@pytest.fixture(scope="module")
+def adversarial_runs():
+    world = CarWorld(n_agents=3, n_obstacles=3)
+    return world, evaluate_setting(world, "adversarial", ["none", "mamps"], 16, 0, latency=False)
+
+
+def test_adversarial_collides_unshielded_but_not_under_mamps(adversarial_runs):
+    _, (summary, _, _) = adversarial_runs
+    by = {r["method"]: r for r in summary}
+    assert by["none"]["pr_safe"] < 0.9
+    assert by["mamps"]["pr_safe"] == 1.0
+    assert by["mamps"]["certified_fraction"] == 1.0
+    assert by["mamps"]["backup_fraction"] > 0
+
+
+def test_paired_episodes_share_start_states(adversarial_runs):
+    _, (_, _, runs) = adversarial_runs
+    np.testing.assert_array_equal(runs["none"].start.agents, runs["mamps"].start.agents)
+    np.testing.assert_array_equal(runs["none"].start.goals, runs["mamps"].start.goals)
+
+
+def test_trajectory_file_replays_through_world_step(tmp_path):
+    path = tmp_path / "traj.npz"
+    evaluate_command(
+        agents=2,
+        obstacles=2,
+        policy="nan",
+        methods="mamps",
+        episodes=3,
+        seed=1,
+        save_trajectories=path,
+    )
+    data = np.load(path)
+    e, t = 3, 300
+    assert data["positions"].shape == (e, t + 1, 2, 2)
+    assert data["speeds"].shape == data["headings"].shape == (e, t + 1, 2)
+    assert data["goals"].shape == (e, 2, 2) and data["obstacles"].shape == (e, 2, 2)
+    assert data["actions"].shape == (e, t, 2, 2) and data["use_learned"].shape == (e, t, 2)
+    assert str(data["method"]) == "mamps" and str(data["policy"]) == "nan"
+    world = CarWorld(n_agents=2, n_obstacles=2)
+    agents0 = np.concatenate(
+        [data["positions"][:, 0], data["speeds"][:, 0, :, None], data["headings"][:, 0, :, None]],
+        axis=-1,
+    )
+
+    def replay(a0, goals, obstacles, actions):
+        state = CarState(
+            agents=a0,
+            goals=goals,
+            obstacles=obstacles,
+            t=jnp.asarray(0, jnp.int32),
+            invalid_action=jnp.zeros(2, bool),
+        )
+
+        def body(s, a):
+            nxt = world.step(s, a)
+            return nxt, nxt.agents
+
+        return jax.lax.scan(body, state, actions)[1]
+
+    agents = jax.jit(jax.vmap(replay))(agents0, data["goals"], data["obstacles"], data["actions"])
+    # Two different XLA programs may fuse the same float32 step differently (FMA), so the
+    # replay matches to float32 rounding accumulated over 300 steps, not bit for bit.
+    np.testing.assert_allclose(
+        np.asarray(agents)[..., :2], data["positions"][:, 1:], rtol=0, atol=2e-5
+    )
+
+
+def test_evaluate_json_schema_and_refusal(tmp_path):
+    out = tmp_path / "out.json"
+    evaluate_command(
+        agents=2, obstacles=1, policy="goal", methods="none,naive", episodes=2, json=out
+    )
+    rows = json.loads(out.read_text())["rows"]
+    keys = {
+        "agents",
+        "obstacles",
+        "policy",
+        "method",
+        "episodes",
+        "seed",
+        "pr_safe",
+        "pr_safe_sampled",
+        "pr_goal",
+        "mean_return",
+        "backup_fraction",
+        "mean_iterations",
+        "certified_fraction",
+        "latency_us_median",
+        "latency_us_p99",
+    }
+    assert len(rows) == 2 and all(keys <= set(r) for r in rows)
+    assert all(r["latency_us_median"] > 0 for r in rows)
+    with pytest.raises(SystemExit, match="overwrite"):
+        evaluate_command(agents=2, obstacles=1, policy="goal", methods="none", episodes=2, json=out)
