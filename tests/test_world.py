@@ -2,12 +2,166 @@
 
 from __future__ import annotations
 
+import functools
+import math
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mamps import CarWorld
+from mamps import CarState, CarWorld
+from mamps.cars import PLACEMENT_DENSITY, _segment_min_dist_sq
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def min_half_width(n_agents: int, n_obstacles: int, **kwargs: float) -> float:
+    """The smallest arena half-width `CarWorld` accepts (mirrors its density rule)."""
+    w = CarWorld(**kwargs)  # defaults for the radii
+    clearance = max(w.agent_clearance, w.obstacle_clearance, 2 * w.obstacle_radius)
+    covered = (n_agents + n_obstacles) * math.pi * clearance**2
+    return math.sqrt(covered / PLACEMENT_DENSITY) / 2 + max(w.robot_radius, w.obstacle_radius)
+
+
+@functools.cache
+def batch_reset(world: CarWorld) -> Callable[[jax.Array], CarState]:
+    """A jit-compiled `vmap(world.reset)`, compiled once per configuration."""
+    return jax.jit(jax.vmap(world.reset))
+
+
+def random_states(world: CarWorld, key: jax.Array, count: int) -> CarState:
+    """`count` random states (batched leaves), speeds anywhere in [0, max_speed]."""
+    states = batch_reset(world)(jax.random.split(key, count))
+    k_v, k_th, k_pos = jax.random.split(jax.random.fold_in(key, 1), 3)
+    n = world.n_agents
+    v = jax.random.uniform(k_v, (count, n), minval=0.0, maxval=world.max_speed)
+    # Pin some speeds to the clip edges exactly.
+    v = v.at[:, 0].set(0.0).at[:, -1].set(world.max_speed)
+    th = jax.random.uniform(k_th, (count, n), minval=-10.0, maxval=10.0)
+    pos = states.agents[..., :2] + jax.random.normal(k_pos, (count, n, 2)) * 0.1
+    agents = jnp.concatenate([pos, v[..., None], th[..., None]], axis=-1)
+    return CarState(
+        agents=agents,
+        goals=states.goals,
+        obstacles=states.obstacles,
+        t=states.t,
+        invalid_action=states.invalid_action,
+    )
+
+
+def random_actions(world: CarWorld, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Actions up to twice the limits, so both clip edges are hit often."""
+    lim = jnp.array([world.max_accel, world.max_steer])
+    return jax.random.uniform(key, (*shape, 2), minval=-2.0, maxval=2.0) * lim
+
+
+def literal_step(world: CarWorld, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The issue's equations, transcribed one agent at a time in float64 Python."""
+    out = []
+    for (x, y, v, theta), (accel, steer) in zip(agents.tolist(), actions.tolist(), strict=True):
+        if not (math.isfinite(accel) and math.isfinite(steer)):
+            accel, steer = -world.max_accel, 0.0
+        a = min(max(accel, -world.max_accel), world.max_accel)
+        d = min(max(steer, -world.max_steer), world.max_steer)
+        out.append(
+            [
+                x + v * math.cos(theta) * world.dt,
+                y + v * math.sin(theta) * world.dt,
+                min(max(v + a * world.dt, 0.0), world.max_speed),
+                theta + (v / world.wheelbase) * math.tan(d) * world.dt,
+            ]
+        )
+    return np.array(out)
+
+
+def trees_equal(a: object, b: object) -> bool:
+    """Bit-for-bit equality of two pytrees of arrays."""
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(leaves_a) == len(leaves_b) and all(
+        np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(leaves_a, leaves_b, strict=True)
+    )
+
+
+def rollout(world: CarWorld, key: jax.Array, steps: int) -> CarState:
+    """Reset with `key`, then `steps` random actions; returns the stacked states."""
+    k_reset, k_act = jax.random.split(key)
+    actions = random_actions(world, k_act, (steps, world.n_agents))
+
+    def body(s: CarState, a: jax.Array) -> tuple[CarState, CarState]:
+        s = world.step(s, a)
+        return s, s
+
+    return jax.lax.scan(body, world.reset(k_reset), actions)[1]
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "value"),
+    [
+        ({"n_agents": 0}, "n_agents=0"),
+        ({"n_agents": -2}, "n_agents=-2"),
+        ({"n_agents": 2.5}, "n_agents=2.5"),
+        ({"n_obstacles": -1}, "n_obstacles=-1"),
+        ({"arena_half_width": -1.0}, "arena_half_width=-1.0"),
+        ({"arena_half_width": 0.0}, "arena_half_width=0.0"),
+        ({"dt": 0.0}, "dt=0.0"),
+        ({"dt": float("nan")}, "dt=nan"),
+        ({"wheelbase": -0.1}, "wheelbase=-0.1"),
+        ({"max_accel": -1.0}, "max_accel=-1.0"),
+        ({"max_steer": -0.5}, "max_steer=-0.5"),
+        ({"max_steer": 2.0}, "max_steer=2.0"),
+        ({"max_speed": 0.0}, "max_speed=0.0"),
+        ({"robot_radius": -0.1}, "robot_radius=-0.1"),
+        ({"obstacle_radius": -0.1}, "obstacle_radius=-0.1"),
+        ({"goal_radius": -0.05}, "goal_radius=-0.05"),
+        ({"margin": -0.01}, "margin=-0.01"),
+        ({"bonus_radius": float("inf")}, "bonus_radius=inf"),
+        ({"bonus_weight": -1.0}, "bonus_weight=-1.0"),
+        ({"collision_weight": -1.0}, "collision_weight=-1.0"),
+        ({"safety": "exact"}, "safety='exact'"),
+        ({"episode_steps": 0}, "episode_steps=0"),
+        ({"n_agents": 64, "n_obstacles": 16}, "arena_half_width=1.0"),
+        ({"arena_half_width": 0.1}, "arena_half_width=0.1"),
+        ({"n_agents": 8, "n_obstacles": 8}, "arena_half_width >= "),
+    ],
+)
+def test_config_errors_name_the_value(kwargs: dict[str, object], value: str) -> None:
+    with pytest.raises(ValueError, match=value.replace("+", r"\+")):
+        CarWorld(**kwargs)  # type: ignore[arg-type]
+
+
+def test_smallest_accepted_arena_matches_the_message() -> None:
+    need = min_half_width(64, 16)
+    CarWorld(n_agents=64, n_obstacles=16, arena_half_width=need * 1.001)
+    with pytest.raises(ValueError, match=f"{need:.3f}"):
+        CarWorld(n_agents=64, n_obstacles=16, arena_half_width=need * 0.999)
+
+
+@pytest.mark.parametrize(
+    ("agents", "goals", "obstacles", "match"),
+    [
+        (np.zeros((2, 4)), np.zeros((3, 2)), np.zeros((3, 2)), r"agents has shape \(2, 4\)"),
+        (np.zeros((3, 3)), np.zeros((3, 2)), np.zeros((3, 2)), r"agents has shape \(3, 3\)"),
+        (np.zeros((3, 4)), np.zeros((3,)), np.zeros((3, 2)), r"goals has shape \(3,\)"),
+        (np.zeros((3, 4)), np.zeros((3, 2)), np.zeros((4, 2)), r"obstacles has shape \(4, 2\)"),
+        (np.full((3, 4), np.nan), np.zeros((3, 2)), np.zeros((3, 2)), "agents holds non-finite"),
+        (np.zeros((3, 4)), np.full((3, 2), np.inf), np.zeros((3, 2)), "goals holds non-finite"),
+        (np.array([[0, 0, -1.0, 0]] * 3), np.zeros((3, 2)), np.zeros((3, 2)), "speeds"),
+        (np.array([[0, 0, 3.5, 0]] * 3), np.zeros((3, 2)), np.zeros((3, 2)), "speeds"),
+    ],
+)
+def test_make_state_errors(
+    agents: np.ndarray, goals: np.ndarray, obstacles: np.ndarray, match: str
+) -> None:
+    with pytest.raises(ValueError, match=match):
+        CarWorld().make_state(agents, goals, obstacles)
 
 
 @pytest.mark.parametrize("shape", [(1, 2), (3, 3), (2,), (4, 2), (3, 2, 1)])
@@ -16,3 +170,312 @@ def test_step_rejects_wrong_action_shape(shape: tuple[int, ...]) -> None:
     state = world.reset(jax.random.key(0))
     with pytest.raises(ValueError, match=r"actions has shape"):
         world.step(state, jnp.zeros(shape))
+    with pytest.raises(ValueError, match=r"actions has shape"):
+        jax.jit(world.step)(state, jnp.zeros(shape))
+
+
+# ----------------------------------------------------------------------------- reset
+
+
+def check_reset_batch(world: CarWorld, states: CarState, own_check: bool = True) -> None:
+    """Every state of a batch is a valid start: float32 numpy checks, and `world.stable`."""
+    agents, goals, obstacles = (
+        np.asarray(a) for a in (states.agents, states.goals, states.obstacles)
+    )
+    b, n, m = agents.shape[0], world.n_agents, world.n_obstacles
+    assert agents.shape == (b, n, 4) and goals.shape == (b, n, 2)
+    assert obstacles.shape == (b, m, 2)
+    assert np.all(agents[..., 2] == 0)
+    assert np.all(np.abs(agents[..., 3]) <= np.pi)
+    assert np.all(np.asarray(states.t) == 0) and not np.any(states.invalid_action)
+    lim = world.arena_half_width
+    for arr in (agents[..., :2], goals, obstacles):
+        assert np.all(np.abs(arr) <= lim)
+    if own_check:
+        assert np.all(jax.jit(jax.vmap(world.stable))(states))
+
+    def pair_dist_sq(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return np.sum((a[:, :, None] - c[:, None]) ** 2, axis=-1)
+
+    off = ~np.eye(n, dtype=bool)
+    f32 = np.float32
+    # Agents mutually safe and goals mutually apart (both agents can sit on their goals).
+    for pts in (agents[..., :2], goals):
+        assert np.all(pair_dist_sq(pts, pts)[:, off] >= f32(world.agent_clearance) ** 2)
+    # Agents and goals clear of every obstacle; obstacles do not overlap each other.
+    for pts in (agents[..., :2], goals):
+        assert np.all(pair_dist_sq(pts, obstacles) >= f32(world.obstacle_clearance) ** 2)
+    off_m = ~np.eye(m, dtype=bool)
+    assert np.all(
+        pair_dist_sq(obstacles, obstacles)[:, off_m] >= f32(2 * world.obstacle_radius) ** 2
+    )
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    n_agents=st.integers(1, 12),
+    n_obstacles=st.integers(0, 8),
+    slack=st.floats(1.0005, 2.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_reset_never_unsafe(n_agents: int, n_obstacles: int, slack: float, seed: int) -> None:
+    world = CarWorld(
+        n_agents=n_agents,
+        n_obstacles=n_obstacles,
+        arena_half_width=min_half_width(n_agents, n_obstacles) * slack,
+    )
+    states = batch_reset(world)(jax.random.split(jax.random.key(seed), 32))
+    check_reset_batch(world, states, own_check=False)  # numpy only: one compile per example
+
+
+def test_reset_at_scale_64_agents_16_obstacles() -> None:
+    world = CarWorld(n_agents=64, n_obstacles=16, arena_half_width=min_half_width(64, 16))
+    states = batch_reset(world)(jax.random.split(jax.random.key(3), 16))
+    check_reset_batch(world, states)
+
+
+def test_reset_default_world_many_keys() -> None:
+    world = CarWorld()
+    states = batch_reset(world)(jax.random.split(jax.random.key(1), 2048))
+    check_reset_batch(world, states)
+    # Uniform placement: positions spread over the whole arena, headings over the circle.
+    p = np.asarray(states.agents[..., :2]).reshape(-1, 2)
+    assert np.all(p.min(axis=0) < -0.8) and np.all(p.max(axis=0) > 0.8)
+    assert abs(float(np.mean(p))) < 0.02
+    th = np.asarray(states.agents[..., 3])
+    assert th.min() < -3.1 and th.max() > 3.1
+
+
+def test_reset_deterministic_per_key_and_vmap_matches_single() -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    keys = jax.random.split(jax.random.key(7), 8)
+    batch = batch_reset(world)(keys)
+    assert trees_equal(batch, batch_reset(world)(keys))
+    single = jax.jit(world.reset)
+    for i in (0, 5):
+        assert trees_equal(single(keys[i]), jax.tree.map(lambda a, i=i: a[i], batch))
+    assert not np.array_equal(batch.agents[0], batch.agents[1])
+
+
+def test_reset_accepts_legacy_uint32_keys() -> None:
+    world = CarWorld()
+    check_reset_batch(world, jax.vmap(world.reset)(jax.random.split(jax.random.PRNGKey(0), 4)))
+
+
+# ----------------------------------------------------------------------------- dynamics
+
+
+def test_rollout_bit_for_bit_deterministic() -> None:
+    world = CarWorld(n_agents=4, n_obstacles=2)
+    run = jax.jit(lambda k: rollout(world, k, 100))
+    first = run(jax.random.key(11))
+    assert trees_equal(first, run(jax.random.key(11)))
+    run_batch = jax.jit(jax.vmap(lambda k: rollout(world, k, 100)))
+    keys = jnp.stack([jax.random.key(11), jax.random.key(12)])
+    batched = run_batch(keys)
+    assert trees_equal(batched, run_batch(keys))
+    assert not np.array_equal(batched.agents[0], batched.agents[1])
+
+
+@pytest.mark.parametrize(
+    "world",
+    [
+        CarWorld(n_agents=4, n_obstacles=2),
+        CarWorld(
+            n_agents=2,
+            n_obstacles=0,
+            dt=0.1,
+            wheelbase=0.3,
+            max_accel=2.5,
+            max_steer=0.5,
+            max_speed=1.0,
+        ),
+    ],
+    ids=["default", "other-constants"],
+)
+def test_step_matches_literal_transcription(world: CarWorld) -> None:
+    count = 256
+    key = jax.random.key(5)
+    states = random_states(world, key, count)
+    actions = random_actions(world, jax.random.fold_in(key, 2), (count, world.n_agents))
+    # Clip edges exactly, and a speed that would clip below 0 / above max_speed.
+    actions = actions.at[:8, :, 0].set(world.max_accel).at[8:16, :, 0].set(-world.max_accel)
+    actions = actions.at[16:24, :, 1].set(world.max_steer).at[24:32, :, 1].set(-world.max_steer)
+    nxt = jax.jit(jax.vmap(world.step))(states, actions)
+    agents, acts = np.asarray(states.agents, np.float64), np.asarray(actions, np.float64)
+    want = np.stack([literal_step(world, agents[b], acts[b]) for b in range(count)])
+    got = np.asarray(nxt.agents, np.float64)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # Clipped speeds are exact, and a car at rest never moves or turns in one step.
+    v_raw = agents[..., 2] + np.clip(acts[..., 0], -world.max_accel, world.max_accel) * world.dt
+    assert np.all(got[..., 2][v_raw <= 0] == 0)
+    assert np.all(got[..., 2][v_raw >= world.max_speed] == np.float32(world.max_speed))
+    rest = agents[..., 2] == 0
+    assert rest.any()
+    np.testing.assert_array_equal(got[rest][:, [0, 1, 3]], agents[rest][:, [0, 1, 3]])
+    assert np.all(nxt.t == states.t + 1) and not np.any(nxt.invalid_action)
+    np.testing.assert_array_equal(nxt.goals, states.goals)
+    np.testing.assert_array_equal(nxt.obstacles, states.obstacles)
+
+
+def test_one_step_by_hand() -> None:
+    world = CarWorld(n_agents=2, n_obstacles=0)
+    state = world.make_state(
+        np.array([[0.0, 0.0, 1.0, 0.0], [0.5, 0.5, 2.0, np.pi / 2]]),
+        np.zeros((2, 2)),
+        np.zeros((0, 2)),
+    )
+    nxt = world.step(state, jnp.array([[0.5, 0.0], [-4.0, np.pi / 4]]))
+    # Agent 0: straight ahead, x += 1 * 0.025, v += 0.5 * 0.025.
+    # Agent 1: heading up, y += 2 * 0.025; brake clipped to -1; theta += 2 / 0.1 * 1 * 0.025.
+    want = [[0.025, 0.0, 1.0125, 0.0], [0.5, 0.55, 1.975, np.pi / 2 + 0.5]]
+    np.testing.assert_allclose(nxt.agents, want, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("column", [0, 1])
+def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
+    world = CarWorld(n_agents=4, n_obstacles=1)
+    state = random_states(world, jax.random.key(9), 1)  # compiled once for all parameters
+    state = jax.tree.map(lambda a: a[0], state)
+    actions = np.asarray(random_actions(world, jax.random.key(10), (4,)), np.float32)
+    broken = actions.copy()
+    broken[1, column] = bad
+    broken[3] = np.nan
+    for step in (world.step, jax.jit(world.step)):
+        nxt = step(state, jnp.asarray(broken))
+        expected = actions.copy()
+        expected[[1, 3]] = np.asarray(world.backup(state))[[1, 3]]
+        assert trees_equal(nxt.agents, step(state, jnp.asarray(expected)).agents)
+        np.testing.assert_array_equal(nxt.invalid_action, [False, True, False, True])
+        assert np.all(np.isfinite(nxt.agents))
+    # The flag describes the last step only.
+    assert not np.any(world.step(nxt, jnp.asarray(actions)).invalid_action)
+
+
+def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one() -> None:
+    world = CarWorld()
+    state = jax.tree.map(lambda a: a[0], random_states(world, jax.random.key(2), 1))
+    states = jax.lax.scan(
+        lambda s, _: (world.step(s, world.backup(s)), s.agents),
+        state,
+        None,
+        length=world.recovery_horizon,
+    )[1]
+    # recovery_horizon states suffice for the car at max_speed to stop, and no fewer do.
+    assert world.recovery_horizon == 121
+    assert np.all(states[-1, :, 2] == 0) and states[-2, -1, 2] > 0
+    # A car at rest stays where it is, heading unchanged.
+    np.testing.assert_array_equal(states[:, 0], np.broadcast_to(states[0, 0], states[:, 0].shape))
+
+
+# ----------------------------------------------------------------------------- safety
+
+
+def test_closest_approach_formula_matches_dense_subsampling() -> None:
+    rng = np.random.default_rng(0)
+    rel0 = rng.normal(size=(1000, 2)) * rng.choice([0.01, 0.3, 3.0], size=(1000, 1))
+    rel1 = rel0 + rng.normal(size=(1000, 2)) * rng.choice([0.0, 0.01, 0.3, 3.0], size=(1000, 1))
+    rel1[:100] = rel0[:100]  # no relative motion
+    rel1[100:200] = -rel0[100:200]  # straight through each other
+    got = np.asarray(
+        _segment_min_dist_sq(jnp.asarray(rel0, jnp.float32), jnp.asarray(rel1, jnp.float32)),
+        np.float64,
+    )
+    s = np.linspace(0.0, 1.0, 4001)
+    pts = rel0[:, None] + s[None, :, None] * (rel1 - rel0)[:, None]
+    dense = np.min(np.sum(pts**2, axis=-1), axis=1)
+    seg_sq = np.sum((rel1 - rel0) ** 2, axis=-1)
+    scale = np.maximum(np.sum(rel0**2, axis=-1), np.sum(rel1**2, axis=-1))
+    tol = 1e-5 * scale + 1e-9
+    assert np.all(got <= dense + tol)  # never misses an approach the samples see
+    assert np.all(got >= dense - seg_sq * (s[1] - s[0]) ** 2 - tol)  # and is not too low
+    np.testing.assert_allclose(got[100:200], 0.0, atol=1e-6)
+
+
+def test_swept_sees_a_corner_cut_that_sampled_misses() -> None:
+    # An agent at max speed passes an obstacle whose centre is h < clearance from its path,
+    # while both sampled endpoints are outside the clearance.
+    kwargs = {"n_agents": 1, "n_obstacles": 1}
+    swept, sampled = CarWorld(**kwargs), CarWorld(**kwargs, safety="sampled")
+    half = swept.max_speed * swept.dt / 2
+    h = 0.218
+    assert math.hypot(half, h) > swept.obstacle_clearance > h
+    state = swept.make_state(
+        np.array([[-half, 0.0, swept.max_speed, 0.0]]), np.zeros((1, 2)), np.array([[0.0, h]])
+    )
+    nxt = swept.step(state, jnp.zeros((1, 2)))
+    assert bool(swept.safe(state)[0]) and bool(swept.safe(nxt)[0])
+    assert bool(sampled.safe_step(state, nxt)[0])
+    assert not bool(swept.safe_step(state, nxt)[0])
+
+
+def test_swept_sees_agents_tunnel_through_each_other() -> None:
+    # Coarse time step: two cars swap sides within one step, never unsafe at a sample.
+    kwargs = {"n_agents": 3, "n_obstacles": 0, "dt": 0.2}
+    swept, sampled = CarWorld(**kwargs), CarWorld(**kwargs, safety="sampled")
+    state = swept.make_state(
+        np.array([[-0.3, 0.0, 3.0, 0.0], [0.3, 0.0, 3.0, np.pi], [0.0, 2.0, 0.0, 0.0]]),
+        np.zeros((3, 2)),
+        np.zeros((0, 2)),
+    )
+    nxt = swept.step(state, jnp.zeros((3, 2)))
+    assert np.all(swept.safe(state)) and np.all(swept.safe(nxt))
+    np.testing.assert_array_equal(sampled.safe_step(state, nxt), [True, True, True])
+    np.testing.assert_array_equal(swept.safe_step(state, nxt), [False, False, True])
+
+
+def test_swept_safety_on_random_transitions() -> None:
+    world = CarWorld(n_agents=5, n_obstacles=4)
+    sampled = CarWorld(n_agents=5, n_obstacles=4, safety="sampled")
+    count = 512
+    key = jax.random.key(4)
+    states = random_states(world, key, count)
+    actions = random_actions(world, jax.random.fold_in(key, 3), (count, world.n_agents))
+    nxt = jax.jit(jax.vmap(world.step))(states, actions)
+    swept_ok = np.asarray(jax.jit(jax.vmap(world.safe_step))(states, nxt))
+    safe = jax.jit(jax.vmap(world.safe))
+    np.testing.assert_array_equal(jax.jit(jax.vmap(sampled.safe_step))(states, nxt), safe(nxt))
+    # Swept-safe implies safe at both samples, bit for bit.
+    assert not np.any(swept_ok & ~np.asarray(safe(states)))
+    assert not np.any(swept_ok & ~np.asarray(safe(nxt)))
+    # Against dense sub-sampling of the straight segments: unsafe iff some sub-sample is
+    # unsafe, up to float32 slack at the boundary.
+    s = jnp.linspace(0.0, 1.0, 65)
+    p0, p1 = states.agents[..., :2], nxt.agents[..., :2]
+    between = p0[None] + s[:, None, None, None] * (p1 - p0)[None]  # (S, B, N, 2)
+    mid = jax.jit(
+        jax.vmap(
+            lambda p: safe(
+                CarState(
+                    agents=jnp.concatenate([p, nxt.agents[..., 2:]], -1),
+                    goals=nxt.goals,
+                    obstacles=nxt.obstacles,
+                    t=nxt.t,
+                    invalid_action=nxt.invalid_action,
+                )
+            )
+        )
+    )(between)
+    dense_ok = np.asarray(jnp.all(mid, axis=0))
+    assert not np.any(swept_ok & ~dense_ok)  # dense sampling never finds what swept missed
+    assert 0 < swept_ok.mean() < 1
+    assert np.mean(swept_ok != dense_ok) < 0.01
+
+
+def test_stable_reached_truncated_and_observe() -> None:
+    world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=3)
+    state = world.make_state(
+        np.array([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 1.0, 0.0]]),
+        np.array([[0.1, 0.0], [-0.5, 0.0]]),
+        np.array([[0.0, 0.6]]),
+    )
+    np.testing.assert_array_equal(world.stable(state), [True, False])
+    np.testing.assert_array_equal(world.reached(state), [True, False])
+    assert not bool(world.truncated(state))
+    assert bool(world.truncated(world.make_state(state.agents, state.goals, state.obstacles, t=3)))
+    obs = world.observe(state)
+    assert obs.shape == (2, world.obs_dim) == (2, 7 + 4 + 2)
+    np.testing.assert_allclose(obs[0], [0, 1, 0, 0, 0, 0.1, 0, 0.5, 0, 1, 0, 0, 0.6], atol=1e-7)
+    one = CarWorld(n_agents=1, n_obstacles=0)
+    assert one.observe(one.reset(jax.random.key(0))).shape == (1, 7)
