@@ -35,8 +35,6 @@ METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
 """Shield methods by name (see `Shield`)."""
 EXACT_MAX_AGENTS = 12
 """Largest N for `exact`: it checks all 2^N configurations at once (4096 rollouts at N=12)."""
-ROLLOUT_UNROLL = 4
-"""Backup steps per iteration of the rollout loop (the early exit is tested every this many)."""
 
 
 class ShieldInfo(eqx.Module):
@@ -71,29 +69,29 @@ class _Search(eqx.Module):
 
 
 def _rollout(system: MultiAgentSystem, state: State, safe0: Array, horizon: int) -> Array:
-    """eta_rec of Algorithm 2 from x_0 = `state`, given eta_safe at x_0 (`safe0`)."""
+    """The eta_rec of Algorithm 2 from x_0 = `state`, given eta_safe at x_0 (`safe0`).
 
-    def undecided(r: _Rollout) -> Array:
-        return jnp.any(r.safe & ~r.recoverable)
+    The loop stops as soon as every agent is decided (recoverable already, or unsafe already:
+    neither can change later), so the result equals the full-length check over
+    x_0 .. x_{horizon-1}.
+    """
 
     def cond(r: _Rollout) -> Array:
-        return (r.t + 1 < horizon) & undecided(r)
-
-    def one_step(r: _Rollout) -> _Rollout:
-        nxt = system.step(r.state, system.backup(r.state))
-        live = r.t + 1 < horizon  # steps past x_{horizon-1} (from the unroll) change nothing
-        safe = r.safe & (system.safe_step(r.state, nxt) | ~live)
-        recoverable = r.recoverable | (safe & system.stable(nxt) & live)
-        return _Rollout(state=nxt, safe=safe, recoverable=recoverable, t=r.t + 1)
+        return (r.t + 1 < horizon) & jnp.any(r.safe & ~r.recoverable)
 
     def body(r: _Rollout) -> _Rollout:
-        for _ in range(ROLLOUT_UNROLL):
-            r = one_step(r)
-        return r
+        nxt = system.step(r.state, system.backup(r.state))
+        safe = r.safe & system.safe_step(r.state, nxt)
+        recoverable = r.recoverable | (safe & system.stable(nxt))
+        return _Rollout(state=nxt, safe=safe, recoverable=recoverable, t=r.t + 1)
 
     safe0 = jnp.asarray(safe0, bool)
-    start = _Rollout(state=state, safe=safe0, recoverable=safe0 & system.stable(state),
-                     t=jnp.asarray(0, jnp.int32))
+    start = _Rollout(
+        state=state,
+        safe=safe0,
+        recoverable=safe0 & system.stable(state),
+        t=jnp.asarray(0, jnp.int32),
+    )
     return jax.lax.while_loop(cond, body, start).recoverable
 
 
@@ -108,9 +106,16 @@ def is_recoverable(system: MultiAgentSystem, state: State, horizon: int | None =
     return _rollout(system, state, system.safe(state), horizon)
 
 
-def _check(system: MultiAgentSystem, state: State, proposed: Array, backup: Array,
-           finite: Array, use_learned: Array, horizon: int) -> Array:
-    """eta = IsRecoverable(f^(pi_b)(x)) for b = `use_learned`, also checking the step itself.
+def _check(
+    system: MultiAgentSystem,
+    state: State,
+    proposed: Array,
+    backup: Array,
+    finite: Array,
+    use_learned: Array,
+    horizon: int,
+) -> Array:
+    """The per-agent eta = IsRecoverable(f^(pi_b)(x)) for b = `use_learned`, step included.
 
     An agent with a non-finite proposed action is simulated with its backup action and, where
     b keeps it learned, reported irrecoverable.
@@ -125,8 +130,9 @@ def _check(system: MultiAgentSystem, state: State, proposed: Array, backup: Arra
 # --------------------------------------------------------------------------- methods
 
 
-def _prepare(system: MultiAgentSystem, state: State, proposed: Array,
-             horizon: int | None) -> tuple[Array, Array, Array, int]:
+def _prepare(
+    system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None
+) -> tuple[Array, Array, Array, int]:
     """(proposed, backup, finite, horizon) with shapes and the horizon validated."""
     shape = (system.n_agents, system.action_dim)
     if jnp.shape(proposed) != shape:
@@ -139,12 +145,21 @@ def _prepare(system: MultiAgentSystem, state: State, proposed: Array,
 
 def _finish(proposed: Array, backup: Array, search: _Search) -> tuple[Array, ShieldInfo]:
     actions = jnp.where(search.use_learned[:, None], proposed, backup)
-    return actions, ShieldInfo(use_learned=search.use_learned, recoverable=search.recoverable,
-                               certified=search.certified, iterations=search.iterations)
+    return actions, ShieldInfo(
+        use_learned=search.use_learned,
+        recoverable=search.recoverable,
+        certified=search.certified,
+        iterations=search.iterations,
+    )
 
 
-def _search(system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None,
-            refine: Callable[[Array, Array], Array]) -> tuple[Array, ShieldInfo]:
+def _search(
+    system: MultiAgentSystem,
+    state: State,
+    proposed: Array,
+    horizon: int | None,
+    refine: Callable[[Array, Array], Array],
+) -> tuple[Array, ShieldInfo]:
     """Check b = all-true, then `refine(b, eta)` until a check certifies or all-backup fails.
 
     `refine` must return a configuration that is all-false or strictly smaller than b, so the
@@ -161,16 +176,24 @@ def _search(system: MultiAgentSystem, state: State, proposed: Array, horizon: in
         certified = jnp.all(eta)
         done = certified | ~jnp.any(s.use_learned)
         b = jnp.where(done, s.use_learned, refine(s.use_learned, eta))
-        return _Search(use_learned=b, recoverable=eta, certified=certified, done=done,
-                       iterations=s.iterations + 1)
+        return _Search(
+            use_learned=b,
+            recoverable=eta,
+            certified=certified,
+            done=done,
+            iterations=s.iterations + 1,
+        )
 
-    start = _Search(use_learned=jnp.ones(n, bool), recoverable=jnp.zeros(n, bool),
-                    certified=jnp.asarray(False), done=jnp.asarray(False),
-                    iterations=jnp.asarray(0, jnp.int32))
+    start = _Search(
+        use_learned=jnp.ones(n, bool),
+        recoverable=jnp.zeros(n, bool),
+        certified=jnp.asarray(False),
+        done=jnp.asarray(False),
+        iterations=jnp.asarray(0, jnp.int32),
+    )
     search = jax.lax.while_loop(cond, body, start)
     # The guard can only bite if `refine` broke its contract; never return unverified actions.
-    search = eqx.tree_at(lambda s: s.use_learned, search,
-                         search.use_learned & search.certified)
+    search = eqx.tree_at(lambda s: s.use_learned, search, search.use_learned & search.certified)
     return _finish(proposed, backup, search)
 
 
@@ -186,8 +209,9 @@ def _naive_refine(b: Array, eta: Array) -> Array:
     return jnp.zeros_like(b)
 
 
-def mamps(system: MultiAgentSystem, state: State, proposed: Array,
-          horizon: int | None = None) -> tuple[Array, ShieldInfo]:
+def mamps(
+    system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None = None
+) -> tuple[Array, ShieldInfo]:
     """Algorithm 1: greedy iterative switching of irrecoverable agents to the backup.
 
     Returns after at most N + 1 checks; if even the all-backup configuration is not
@@ -196,8 +220,9 @@ def mamps(system: MultiAgentSystem, state: State, proposed: Array,
     return _search(system, state, proposed, horizon, _mamps_refine)
 
 
-def naive(system: MultiAgentSystem, state: State, proposed: Array,
-          horizon: int | None = None) -> tuple[Array, ShieldInfo]:
+def naive(
+    system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None = None
+) -> tuple[Array, ShieldInfo]:
     """Algorithm 3: single-agent MPS over the joint system (all learned, or all backup).
 
     The all-backup fallback is checked too (a second check), only to report `certified`.
@@ -205,14 +230,19 @@ def naive(system: MultiAgentSystem, state: State, proposed: Array,
     return _search(system, state, proposed, horizon, _naive_refine)
 
 
-def none(system: MultiAgentSystem, state: State, proposed: Array,
-         horizon: int | None = None) -> tuple[Array, ShieldInfo]:
+def none(
+    system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None = None
+) -> tuple[Array, ShieldInfo]:
     """No shield: the proposed actions unchanged; `info` reports what one check would say."""
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
     use_learned = jnp.ones(system.n_agents, bool)
     eta = _check(system, state, proposed, backup, finite, use_learned, horizon)
-    return proposed, ShieldInfo(use_learned=use_learned, recoverable=eta,
-                                certified=jnp.all(eta), iterations=jnp.asarray(1, jnp.int32))
+    return proposed, ShieldInfo(
+        use_learned=use_learned,
+        recoverable=eta,
+        certified=jnp.all(eta),
+        iterations=jnp.asarray(1, jnp.int32),
+    )
 
 
 def exact_configurations(n_agents: int) -> np.ndarray:
@@ -228,8 +258,9 @@ def exact_configurations(n_agents: int) -> np.ndarray:
     return bits[order].astype(bool)
 
 
-def exact(system: MultiAgentSystem, state: State, proposed: Array,
-          horizon: int | None = None) -> tuple[Array, ShieldInfo]:
+def exact(
+    system: MultiAgentSystem, state: State, proposed: Array, horizon: int | None = None
+) -> tuple[Array, ShieldInfo]:
     """Equation (1): a configuration with the largest ||b||_1 whose next state is recoverable.
 
     All 2^N configurations are checked in one vmapped call; ties follow
@@ -238,20 +269,27 @@ def exact(system: MultiAgentSystem, state: State, proposed: Array,
     """
     configs = jnp.asarray(exact_configurations(system.n_agents))
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
-    etas = jax.vmap(lambda b: _check(system, state, proposed, backup, finite, b, horizon))(
-        configs)
+    etas = jax.vmap(lambda b: _check(system, state, proposed, backup, finite, b, horizon))(configs)
     ok = jnp.all(etas, axis=1)
     best = jnp.argmax(ok)  # the first certified configuration; the last one is all-backup
     certified = ok[best]
     chosen = jnp.where(certified, best, len(configs) - 1)
-    search = _Search(use_learned=configs[chosen] & certified, recoverable=etas[chosen],
-                     certified=certified, done=jnp.asarray(True),
-                     iterations=jnp.asarray(len(configs), jnp.int32))
+    search = _Search(
+        use_learned=configs[chosen] & certified,
+        recoverable=etas[chosen],
+        certified=certified,
+        done=jnp.asarray(True),
+        iterations=jnp.asarray(len(configs), jnp.int32),
+    )
     return _finish(proposed, backup, search)
 
 
 _METHODS: dict[str, Callable[..., tuple[Array, ShieldInfo]]] = {
-    "none": none, "naive": naive, "mamps": mamps, "exact": exact}
+    "none": none,
+    "naive": naive,
+    "mamps": mamps,
+    "exact": exact,
+}
 
 
 # --------------------------------------------------------------------------- the shield
@@ -274,8 +312,9 @@ class Shield(eqx.Module):
     method: str = eqx.field(static=True)
     horizon: int = eqx.field(static=True)
 
-    def __init__(self, system: MultiAgentSystem, method: str = "mamps",
-                 horizon: int | None = None) -> None:
+    def __init__(
+        self, system: MultiAgentSystem, method: str = "mamps", horizon: int | None = None
+    ) -> None:
         if not isinstance(system, MultiAgentSystem):
             raise ValueError(f"system={system!r} does not implement mamps.MultiAgentSystem.")
         if method not in METHODS:
@@ -295,8 +334,10 @@ def _horizon(system: MultiAgentSystem, horizon: int | None) -> int:
     if horizon is None:
         horizon = system.recovery_horizon
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
-        raise ValueError(f"horizon={horizon!r} is invalid: it must be an integer >= 1 (the "
-                         "number of states in a backup rollout), or None for the default.")
+        raise ValueError(
+            f"horizon={horizon!r} is invalid: it must be an integer >= 1 (the "
+            "number of states in a backup rollout), or None for the default."
+        )
     return int(horizon)
 
 
@@ -304,4 +345,5 @@ def _check_exact(n_agents: int) -> None:
     if n_agents > EXACT_MAX_AGENTS:
         raise ValueError(
             f"method='exact' checks all 2^N configurations and supports N <= "
-            f"{EXACT_MAX_AGENTS}; this system has N={n_agents}. Use method='mamps'.")
+            f"{EXACT_MAX_AGENTS}; this system has N={n_agents}. Use method='mamps'."
+        )
