@@ -80,7 +80,7 @@ def episode_gif_from_run(
         t=jnp.arange(steps, dtype=jnp.int32),
         invalid_action=jnp.zeros((steps, n), bool),
     )
-    on_backup = ~run.steps.use_learned[episode]
+    on_backup = ~np.asarray(run.steps.use_learned[episode])
     return episode_gif(world, states, path, highlight=on_backup, every=every, title=title)
 
 
@@ -95,3 +95,61 @@ def fig3(path: Path) -> Path:
         if metrics.is_file():
             runs.append((f"{agents}A{obstacles}O", metrics))
     return plot_curves(runs, path, title="MADDPG training (shipped policies)")
+
+
+def fig2(path: Path, lookahead: int = 60) -> Path:
+    """The paper's Fig. 2: the same state under the naive shield and MAMPS.
+
+    Panels: the start with the learned actions' predicted paths, then each shield's decision
+    (agents on the backup highlighted) with the paths it commits to: the chosen action, then
+    the backup policy for `lookahead` steps.
+    """
+    import jax
+
+    from mamps.render import draw_state
+    from mamps.scenarios import fig2_actions, fig2_state
+    from mamps.shield import Shield
+
+    world = CarWorld(n_agents=3, n_obstacles=3)
+    state, learned = fig2_state(world), fig2_actions(world)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
+    panels: list[tuple[str, Any, np.ndarray | None]] = [
+        ("learned actions, held: the middle car hits the obstacle", learned, None)
+    ]
+    for method in ("naive", "mamps"):
+        actions, info = jax.jit(Shield(world, method=method))(state, learned)
+        kept = int(np.sum(info.use_learned))
+        panels.append(
+            (
+                f"{METHOD_LABELS[method]}: {kept} of 3 keep the learned action",
+                actions,
+                ~np.asarray(info.use_learned),
+            )
+        )
+    for ax, (title, actions, on_backup) in zip(axes, panels, strict=True):
+        draw_state(world, state, ax=ax, highlight=on_backup, title=title)
+        path_xy = _committed_path(world, state, actions, lookahead, hold=on_backup is None)
+        for i in range(world.n_agents):
+            ax.plot(path_xy[:, i, 0], path_xy[:, i, 1], ":", color="k", lw=1)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _committed_path(
+    world: CarWorld, state: CarState, actions: Any, steps: int, hold: bool
+) -> np.ndarray:
+    """Positions (steps + 2, N, 2) after `actions`, then the backup (or `actions`, held)."""
+    import jax
+
+    nxt = world.step(state, actions)
+
+    def body(s: CarState, _: None) -> tuple[CarState, Any]:
+        s = world.step(s, actions if hold else world.backup(s))
+        return s, s.positions
+
+    _, rest = jax.lax.scan(body, nxt, None, length=steps)
+    return np.concatenate(
+        [np.asarray(state.positions)[None], np.asarray(nxt.positions)[None], np.asarray(rest)]
+    )
