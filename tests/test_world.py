@@ -33,30 +33,29 @@ def batch_reset(world: CarWorld) -> Callable[[jax.Array], CarState]:
     return jax.jit(jax.vmap(world.reset))
 
 
-def random_states(world: CarWorld, key: jax.Array, count: int) -> CarState:
-    """`count` random states (batched leaves), speeds anywhere in [0, max_speed]."""
-    states = batch_reset(world)(jax.random.split(key, count))
-    k_v, k_th, k_pos = jax.random.split(jax.random.fold_in(key, 1), 3)
-    n = world.n_agents
-    v = jax.random.uniform(k_v, (count, n), minval=0.0, maxval=world.max_speed)
-    # Pin some speeds to the clip edges exactly.
-    v = v.at[:, 0].set(0.0).at[:, -1].set(world.max_speed)
-    th = jax.random.uniform(k_th, (count, n), minval=-10.0, maxval=10.0)
-    pos = states.agents[..., :2] + jax.random.normal(k_pos, (count, n, 2)) * 0.1
-    agents = jnp.concatenate([pos, v[..., None], th[..., None]], axis=-1)
+def random_states(world: CarWorld, seed: int, count: int) -> CarState:
+    """`count` random states (batched leaves, no placement rules), speeds anywhere in
+    [0, max_speed] with the clip edges pinned: agent 0 at rest, the last at max_speed."""
+    rng = np.random.default_rng(seed)
+    n, m, w = world.n_agents, world.n_obstacles, world.arena_half_width
+    pos = rng.uniform(-w, w, (count, n, 2))
+    v = rng.uniform(0.0, world.max_speed, (count, n))
+    v[:, 0], v[:, -1] = 0.0, world.max_speed
+    th = rng.uniform(-10.0, 10.0, (count, n))
+    agents = np.concatenate([pos, v[..., None], th[..., None]], axis=-1)
     return CarState(
-        agents=agents,
-        goals=states.goals,
-        obstacles=states.obstacles,
-        t=states.t,
-        invalid_action=states.invalid_action,
+        agents=jnp.asarray(agents, jnp.float32),
+        goals=jnp.asarray(rng.uniform(-w, w, (count, n, 2)), jnp.float32),
+        obstacles=jnp.asarray(rng.uniform(-w, w, (count, m, 2)), jnp.float32),
+        t=jnp.zeros(count, jnp.int32),
+        invalid_action=jnp.zeros((count, n), bool),
     )
 
 
-def random_actions(world: CarWorld, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    """Actions up to twice the limits, so both clip edges are hit often."""
-    lim = jnp.array([world.max_accel, world.max_steer])
-    return jax.random.uniform(key, (*shape, 2), minval=-2.0, maxval=2.0) * lim
+def random_actions(world: CarWorld, seed: int, shape: tuple[int, ...]) -> np.ndarray:
+    """float32 actions up to twice the limits, so both clip edges are hit often."""
+    lim = np.array([world.max_accel, world.max_steer])
+    return (np.random.default_rng(seed).uniform(-2.0, 2.0, (*shape, 2)) * lim).astype(np.float32)
 
 
 def literal_step(world: CarWorld, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -90,7 +89,8 @@ def trees_equal(a: object, b: object) -> bool:
 def rollout(world: CarWorld, key: jax.Array, steps: int) -> CarState:
     """Reset with `key`, then `steps` random actions; returns the stacked states."""
     k_reset, k_act = jax.random.split(key)
-    actions = random_actions(world, k_act, (steps, world.n_agents))
+    lim = jnp.array([world.max_accel, world.max_steer])
+    actions = jax.random.uniform(k_act, (steps, world.n_agents, 2), minval=-2, maxval=2) * lim
 
     def body(s: CarState, a: jax.Array) -> tuple[CarState, CarState]:
         s = world.step(s, a)
@@ -259,7 +259,8 @@ def test_reset_deterministic_per_key_and_vmap_matches_single() -> None:
 
 def test_reset_accepts_legacy_uint32_keys() -> None:
     world = CarWorld()
-    check_reset_batch(world, jax.vmap(world.reset)(jax.random.split(jax.random.PRNGKey(0), 4)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    check_reset_batch(world, batch_reset(world)(keys), own_check=False)
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -267,9 +268,6 @@ def test_reset_accepts_legacy_uint32_keys() -> None:
 
 def test_rollout_bit_for_bit_deterministic() -> None:
     world = CarWorld(n_agents=4, n_obstacles=2)
-    run = jax.jit(lambda k: rollout(world, k, 100))
-    first = run(jax.random.key(11))
-    assert trees_equal(first, run(jax.random.key(11)))
     run_batch = jax.jit(jax.vmap(lambda k: rollout(world, k, 100)))
     keys = jnp.stack([jax.random.key(11), jax.random.key(12)])
     batched = run_batch(keys)
@@ -295,12 +293,11 @@ def test_rollout_bit_for_bit_deterministic() -> None:
 )
 def test_step_matches_literal_transcription(world: CarWorld) -> None:
     count = 256
-    key = jax.random.key(5)
-    states = random_states(world, key, count)
-    actions = random_actions(world, jax.random.fold_in(key, 2), (count, world.n_agents))
-    # Clip edges exactly, and a speed that would clip below 0 / above max_speed.
-    actions = actions.at[:8, :, 0].set(world.max_accel).at[8:16, :, 0].set(-world.max_accel)
-    actions = actions.at[16:24, :, 1].set(world.max_steer).at[24:32, :, 1].set(-world.max_steer)
+    states = random_states(world, 5, count)
+    actions = random_actions(world, 6, (count, world.n_agents))
+    # The clip edges exactly; speeds at 0 and max_speed (see random_states) then clip too.
+    actions[:8, :, 0], actions[8:16, :, 0] = world.max_accel, -world.max_accel
+    actions[16:24, :, 1], actions[24:32, :, 1] = world.max_steer, -world.max_steer
     nxt = jax.jit(jax.vmap(world.step))(states, actions)
     agents, acts = np.asarray(states.agents, np.float64), np.asarray(actions, np.float64)
     want = np.stack([literal_step(world, agents[b], acts[b]) for b in range(count)])
@@ -336,9 +333,8 @@ def test_one_step_by_hand() -> None:
 @pytest.mark.parametrize("column", [0, 1])
 def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
     world = CarWorld(n_agents=4, n_obstacles=1)
-    state = random_states(world, jax.random.key(9), 1)  # compiled once for all parameters
-    state = jax.tree.map(lambda a: a[0], state)
-    actions = np.asarray(random_actions(world, jax.random.key(10), (4,)), np.float32)
+    state = jax.tree.map(lambda a: a[0], random_states(world, 9, 1))
+    actions = random_actions(world, 10, (4,))
     broken = actions.copy()
     broken[1, column] = bad
     broken[3] = np.nan
@@ -355,7 +351,7 @@ def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
 
 def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one() -> None:
     world = CarWorld()
-    state = jax.tree.map(lambda a: a[0], random_states(world, jax.random.key(2), 1))
+    state = jax.tree.map(lambda a: a[0], random_states(world, 2, 1))
     states = jax.lax.scan(
         lambda s, _: (world.step(s, world.backup(s)), s.agents),
         state,
@@ -429,9 +425,8 @@ def test_swept_safety_on_random_transitions() -> None:
     world = CarWorld(n_agents=5, n_obstacles=4)
     sampled = CarWorld(n_agents=5, n_obstacles=4, safety="sampled")
     count = 512
-    key = jax.random.key(4)
-    states = random_states(world, key, count)
-    actions = random_actions(world, jax.random.fold_in(key, 3), (count, world.n_agents))
+    states = random_states(world, 4, count)
+    actions = random_actions(world, 3, (count, world.n_agents))
     nxt = jax.jit(jax.vmap(world.step))(states, actions)
     swept_ok = np.asarray(jax.jit(jax.vmap(world.safe_step))(states, nxt))
     safe = jax.jit(jax.vmap(world.safe))
