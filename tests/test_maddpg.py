@@ -67,10 +67,12 @@ def np_scales(world: CarWorld) -> tuple[np.ndarray, np.ndarray]:
 
 
 def np_mlp(mlp: eqx.nn.MLP, i: int, x: np.ndarray) -> np.ndarray:
-    """Agent i's network of a stacked ensemble, as plain numpy (ReLU hidden layers)."""
+    """Agent i's network of a stacked ensemble (member 0 if shared), as plain numpy."""
     h = x
     for k, layer in enumerate(mlp.layers):
-        h = h @ np.asarray(layer.weight[i], np.float64).T + np.asarray(layer.bias[i], np.float64)
+        member = i if layer.weight.shape[0] > 1 else 0
+        w, b = (np.asarray(p[member], np.float64) for p in (layer.weight, layer.bias))
+        h = h @ w.T + b
         if k < len(mlp.layers) - 1:
             h = np.maximum(h, 0)
     return h
@@ -88,14 +90,19 @@ def np_actions(actors: eqx.nn.MLP, world: CarWorld, obs: np.ndarray) -> np.ndarr
 def np_q(
     critics: eqx.nn.MLP, world: CarWorld, i: int, obs: np.ndarray, actions: np.ndarray
 ) -> np.ndarray:
+    """Critic i sees agent i first, then the others in index order."""
     s_obs, s_act = np_scales(world)
+    order = [i] + [j for j in range(world.n_agents) if j != i]
     b = obs.shape[0]
-    x = np.concatenate([(obs / s_obs).reshape(b, -1), (actions / s_act).reshape(b, -1)], -1)
+    x = np.concatenate(
+        [(obs[:, order] / s_obs).reshape(b, -1), (actions[:, order] / s_act).reshape(b, -1)], -1
+    )
     return np_mlp(critics, i, x)[:, 0]
 
 
-def test_critic_loss_matches_numpy_transcription():
-    world, cfg = tiny_world(2, 1), TrainConfig(**TINY)
+@pytest.mark.parametrize("share", [True, False])
+def test_critic_loss_matches_numpy_transcription(share):
+    world, cfg = tiny_world(3, 1), TrainConfig(**TINY, share_networks=share)
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(3), 4)
     critics, t_critics = init_critics(k1, world, cfg), init_critics(k2, world, cfg)
     t_actors = init_actors(k3, world, cfg)
@@ -118,7 +125,7 @@ def test_critic_loss_matches_numpy_transcription():
 def test_critic_loss_constant_critic_by_hand():
     # A critic whose output layer is zero with bias c predicts c everywhere, so the loss is
     # sum_i mean_b (c_i - r_i - gamma c_i')^2 with c' the target critic's bias.
-    world, cfg = tiny_world(2, 0), TrainConfig(**TINY)
+    world, cfg = tiny_world(2, 0), TrainConfig(**TINY, share_networks=False)
     critics = init_critics(jax.random.PRNGKey(0), world, cfg)
     last = critics.layers[-1]
     const = eqx.tree_at(
@@ -137,8 +144,9 @@ def test_critic_loss_constant_critic_by_hand():
     np.testing.assert_allclose(float(critic_loss(const, y, world, batch)), 11.75, rtol=1e-6)
 
 
-def test_actor_loss_replaces_only_own_action():
-    world, cfg = tiny_world(3, 0), TrainConfig(**TINY)
+@pytest.mark.parametrize("share", [True, False])
+def test_actor_loss_replaces_only_own_action(share):
+    world, cfg = tiny_world(3, 0), TrainConfig(**TINY, share_networks=share)
     actors = init_actors(jax.random.PRNGKey(5), world, cfg)
     critics = init_critics(jax.random.PRNGKey(6), world, cfg)
     batch = random_batch(world, 4, seed=1)

@@ -20,6 +20,7 @@ def train_command(
     force: bool = False,
     eval_episodes: int | None = None,
     progress: bool = True,
+    max_minutes: float | None = None,
 ) -> Path:
     """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
 
@@ -34,6 +35,7 @@ def train_command(
         force: Delete `out` first if it exists.
         eval_episodes: Held-out episodes per evaluation (default: the preset's).
         progress: Show the progress bar.
+        max_minutes: Stop (checkpointed, resumable) after this many minutes of training.
     """
     from mamps.maddpg.run import train
 
@@ -46,6 +48,17 @@ def train_command(
     if eval_episodes is not None:
         overrides["eval_episodes"] = eval_episodes
     cfg = make_preset(preset, agents, **overrides)
-    state = train(world, cfg, Path(out), resume=resume, force=force, progress=progress)
+    if max_minutes is not None and not max_minutes > 0:
+        raise ValueError(f"--max-minutes {max_minutes!r} is invalid: it must be > 0.")
+    max_seconds = None if max_minutes is None else 60 * max_minutes
+    state = train(
+        world,
+        cfg,
+        Path(out),
+        resume=resume,
+        force=force,
+        progress=progress,
+        max_seconds=max_seconds,
+    )
     print(f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {out}")
     return Path(out)

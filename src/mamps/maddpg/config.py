@@ -20,6 +20,9 @@ class TrainConfig:
     """Units in each hidden layer of the actors and critics."""
     hidden_layers: int = 2
     """Hidden layers of the actors and critics (each followed by a ReLU)."""
+    share_networks: bool = False
+    """One actor and one critic shared by all agents (fed in each agent's own order) instead
+    of one per agent; the agents are interchangeable, so each network sees N times the data."""
     actor_lr: float = 1e-3
     """Adam learning rate of the actors."""
     critic_lr: float = 1e-3
@@ -42,9 +45,9 @@ class TrainConfig:
     """Std of the Gaussian exploration noise, as a fraction of each action's range."""
     warmup_steps: int = 10_000
     """Environment steps of uniformly random actions before learning starts."""
-    total_steps: int = 1_000_000
+    total_steps: int = 2_000_000
     """Environment steps (summed over the parallel worlds) to train for."""
-    reward_scale: float = 1.0
+    reward_scale: float = 0.1
     """Rewards are multiplied by this before entering the critic targets."""
     eval_every: int = 50_000
     """Environment steps between held-out evaluations of the unshielded policy."""

@@ -37,22 +37,45 @@ def _mlp(key: Array, in_size: int, out_size: int, cfg: TrainConfig) -> eqx.nn.ML
     )
 
 
+def ego_order(n_agents: int) -> np.ndarray:
+    """(N, N) agent orders: row i is [i, then the others in index order] (as in observe)."""
+    return np.array(
+        [[i] + [j for j in range(n_agents) if j != i] for i in range(n_agents)], np.int32
+    )
+
+
+def _members(cfg: TrainConfig, world: CarWorld) -> int:
+    return 1 if cfg.share_networks else world.n_agents
+
+
+def per_agent(ensemble: eqx.nn.MLP, n_agents: int) -> eqx.nn.MLP:
+    """The ensemble with one member per agent (a shared network is broadcast N times)."""
+    return jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (n_agents,) + x.shape[1:]) if eqx.is_array(x) else x, ensemble
+    )
+
+
 def init_actors(key: Array, world: CarWorld, cfg: TrainConfig) -> eqx.nn.MLP:
-    """N stacked actors o_i -> pre-tanh action (leaves have a leading axis of size N)."""
-    keys = jax.random.split(key, world.n_agents)
+    """Stacked actors o_i -> pre-tanh action (leading axis N, or 1 with shared networks)."""
+    keys = jax.random.split(key, _members(cfg, world))
     return eqx.filter_vmap(lambda k: _mlp(k, world.obs_dim, world.action_dim, cfg))(keys)
 
 
 def init_critics(key: Array, world: CarWorld, cfg: TrainConfig) -> eqx.nn.MLP:
-    """N stacked centralised critics Q_i(o_1..o_N, a_1..a_N) -> scalar."""
-    keys = jax.random.split(key, world.n_agents)
+    """Stacked centralised critics Q_i(o_i, o_-i, a_i, a_-i) -> scalar (leading axis N or 1).
+
+    Critic i sees the joint observation and action in agent i's order (itself first), so one
+    shared critic can serve every agent.
+    """
+    keys = jax.random.split(key, _members(cfg, world))
     joint = world.n_agents * (world.obs_dim + world.action_dim)
     return eqx.filter_vmap(lambda k: _mlp(k, joint, 1, cfg))(keys)
 
 
 def act(actors: eqx.nn.MLP, world: CarWorld, obs: Array) -> Array:
     """Deterministic actions mu_i(o_i) for one joint observation: (N, obs_dim) -> (N, 2)."""
-    raw = eqx.filter_vmap(lambda m, o: m(o))(actors, obs / obs_scale(world))
+    members = per_agent(actors, world.n_agents)
+    raw = eqx.filter_vmap(lambda m, o: m(o))(members, obs / obs_scale(world))
     return jnp.tanh(raw) * action_scale(world)
 
 
@@ -62,27 +85,27 @@ def act_batch(actors: eqx.nn.MLP, world: CarWorld, obs: Array) -> Array:
 
 
 def q_values(critics: eqx.nn.MLP, world: CarWorld, obs: Array, actions: Array) -> Array:
-    """Every agent's Q_i of a batch of joint observations and actions: -> (B, N)."""
-    x = jnp.concatenate(
-        [
-            (obs / obs_scale(world)).reshape(obs.shape[0], -1),
-            (actions / action_scale(world)).reshape(actions.shape[0], -1),
-        ],
-        axis=-1,
+    """Every agent's Q_i of joint observations (B, N, obs_dim) and actions (B, N, 2): (B, N)."""
+    joint = jnp.broadcast_to(
+        actions[:, None], (actions.shape[0], world.n_agents) + actions.shape[1:]
     )
-
-    def one_critic(critic: eqx.nn.MLP) -> Array:
-        return jax.vmap(critic)(x)[:, 0]
-
-    return eqx.filter_vmap(one_critic, out_axes=1)(critics)
+    return q_values_per_agent(critics, world, obs, joint)
 
 
 def q_values_per_agent(critics: eqx.nn.MLP, world: CarWorld, obs: Array, actions: Array) -> Array:
     """Q_i(x, a^(i)) where critic i sees its own joint actions a^(i): actions (B, N, N, 2)."""
-    flat_obs = (obs / obs_scale(world)).reshape(obs.shape[0], -1)
+    order = jnp.asarray(ego_order(world.n_agents))
+    b = obs.shape[0]
+    scaled_obs = obs / obs_scale(world)
 
-    def one_critic(critic: eqx.nn.MLP, a: Array) -> Array:
-        x = jnp.concatenate([flat_obs, (a / action_scale(world)).reshape(a.shape[0], -1)], -1)
+    def one_critic(critic: eqx.nn.MLP, a: Array, idx: Array) -> Array:
+        x = jnp.concatenate(
+            [scaled_obs[:, idx].reshape(b, -1), (a[:, idx] / action_scale(world)).reshape(b, -1)],
+            -1,
+        )
         return jax.vmap(critic)(x)[:, 0]
 
-    return eqx.filter_vmap(one_critic, in_axes=(eqx.if_array(0), 1), out_axes=1)(critics, actions)
+    members = per_agent(critics, world.n_agents)
+    return eqx.filter_vmap(one_critic, in_axes=(eqx.if_array(0), 1, 0), out_axes=1)(
+        members, actions, order
+    )

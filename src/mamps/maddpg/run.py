@@ -186,8 +186,13 @@ def train(
     resume: bool = False,
     force: bool = False,
     progress: bool = True,
+    max_seconds: float | None = None,
 ) -> TrainState:
-    """Train MADDPG on `world` with `cfg`, writing the run into `out`; returns the final state."""
+    """Train MADDPG on `world` with `cfg`, writing the run into `out`; returns the final state.
+
+    With `max_seconds`, training stops early (checkpointed, resumable) once this session has
+    run that long.
+    """
     from tqdm import tqdm
 
     out = Path(out)
@@ -224,7 +229,8 @@ def train(
             window.add(metrics)
             steps = int(state.env_steps)
             bar.update(cfg.steps_per_iter)
-            last = steps >= cfg.total_steps
+            out_of_time = max_seconds is not None and time.perf_counter() - start > max_seconds
+            last = steps >= cfg.total_steps or out_of_time
             if steps >= next_log or steps >= next_eval or last:
                 elapsed = time.perf_counter() - start
                 row = {
@@ -250,6 +256,8 @@ def train(
             if steps >= next_ckpt or last:
                 ckpt.save(out / CHECKPOINT, state, _header(world, cfg, state, "train"))
                 next_ckpt = _next(steps, cfg.checkpoint_every)
+            if out_of_time:
+                break
     finally:
         bar.close()
         log.close()

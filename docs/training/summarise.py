@@ -1,0 +1,54 @@
+"""Evaluate the shipped policies on 500 held-out episodes and collect the training costs.
+
+Run from the repository root: `.venv/bin/python docs/training/summarise.py`. Writes
+docs/training/results.json, which docs/training/README.md quotes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+from mamps.cars import CarWorld
+from mamps.maddpg.evaluation import eval_keys, evaluate_policy
+from mamps.maddpg.policy import load_policy, setting_name
+
+HERE = Path(__file__).parent
+EPISODES = 500
+EVAL_SEED = 2026
+"""Seed of the held-out episodes (the EVAL stream, which training never draws from)."""
+
+
+def main() -> None:
+    results = {}
+    for n, m in ((3, 3), (3, 4), (4, 3), (4, 4)):
+        name = setting_name(n, m)
+        world = CarWorld(n_agents=n, n_obstacles=m)
+        t0 = time.perf_counter()
+        res = evaluate_policy(world, load_policy(n, m), eval_keys(EVAL_SEED, EPISODES))
+        row = {
+            "pr_goal": res.pr_goal,
+            "pr_safe": res.pr_safe,
+            "mean_return": res.mean_return,
+            "episodes": EPISODES,
+            "eval_seconds": time.perf_counter() - t0,
+        }
+        metrics = HERE / name / "metrics.csv"
+        if metrics.is_file():
+            with open(metrics, newline="") as f:
+                last = list(csv.DictReader(f))[-1]
+            row.update(
+                env_steps=int(last["env_steps"]),
+                updates=int(last["updates"]),
+                wall_s=float(last["wall_s"]),
+                steps_per_s=int(last["env_steps"]) / float(last["wall_s"]),
+            )
+        results[name] = row
+        print(name, json.dumps(row))
+    (HERE / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
