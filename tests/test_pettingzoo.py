@@ -48,6 +48,7 @@ def test_spaces_and_reset() -> None:
         np.testing.assert_array_equal(act_space.high, high)
         assert act_space.dtype == np.float32
         assert set(infos[agent]) >= {"reached", "safe", "invalid_action"}
+        assert infos[agent]["safe"] is True and infos[agent]["invalid_action"] is False
     state = env.world_state
     assert np.all(state.speeds == 0)  # a stable start
 

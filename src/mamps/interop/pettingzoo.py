@@ -49,9 +49,9 @@ def _compiled(world: CarWorld, shield: str | None) -> tuple[Callable[..., Any], 
 
         guard = Shield(world, method=shield)
 
-    def reset(key: Array) -> tuple[CarState, Array]:
+    def reset(key: Array) -> tuple[CarState, Array, Array, Array]:
         state = world.reset(key)
-        return state, world.observe(state)
+        return state, world.observe(state), world.reached(state), world.safe(state)
 
     def step(state: CarState, proposed: Array) -> _Transition:
         if guard is None:
@@ -135,13 +135,12 @@ class _CarParallelEnv:
         if seed is not None:
             self._key = _seed_key(seed)
         self._key, key = jax.random.split(self._key)
-        state, obs = jax.device_get(self._reset_fn(key))
+        state, obs, reached, safe = jax.device_get(self._reset_fn(key))
         self._state = state
         self._highlight = np.zeros(self.world.n_agents, bool)
         self.agents = list(self.possible_agents)
-        reached = np.asarray(self.world.reached(state))
         infos = {
-            a: {"reached": bool(reached[i]), "safe": True, "invalid_action": False}
+            a: {"reached": bool(reached[i]), "safe": bool(safe[i]), "invalid_action": False}
             for i, a in enumerate(self.agents)
         }
         return self._per_agent(obs), infos
