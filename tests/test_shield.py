@@ -1,0 +1,485 @@
+"""Tests of the shield: parity with a literal transcription, Theorem 1, Fig. 2, edge cases."""
+
+from __future__ import annotations
+
+import ast
+import functools
+import inspect
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import reference_shield as ref
+from mamps import CarState, CarWorld, scenarios, shield
+from mamps.shield import Shield, is_recoverable
+
+MODES = ("swept", "sampled")
+PARITY_STATES = 1000
+OBSTACLES = 3
+
+# --------------------------------------------------------------------------- random states
+
+
+@functools.cache
+def random_states(seed: int, n: int, m: int, count: int) -> dict[str, np.ndarray]:
+    """Crowded, moving states of the kind a shield meets: 95% recoverable, 5% not.
+
+    Positions by rejection (every contact distance respected, so the start is safe); speeds
+    25% at rest, 5% at max_speed, the rest uniform in [0, 1.5]; half the cars head at their
+    nearest agent or obstacle (with noise); the cars that the literal Algorithm 2 (swept)
+    finds irrecoverable are then stopped. 95% are drawn among the stopped-and-checked states
+    that are recoverable, 5% among the irrecoverable states as first drawn. Proposed actions reach
+    beyond the action box and 5% of the agents propose NaN or inf.
+    """
+    cars = ref.Cars(n_agents=n, n_obstacles=m, swept=True)
+    want = {True: count - count // 20, False: count // 20}
+    horizon = CarWorld().recovery_horizon
+    kept: dict[bool, list[dict[str, np.ndarray]]] = {True: [], False: []}
+    for round_ in range(100):
+        pool = _candidate_states(seed * 1000 + round_, n, m, count)
+        agents, obstacles = pool["agents"], pool["obstacles"]
+        rec0 = ref.is_recoverable(cars, agents, agents, obstacles, horizon)
+        repaired = dict(pool, agents=agents.copy())
+        repaired["agents"][..., 2] = np.where(rec0, agents[..., 2], 0)  # stop the doomed cars
+        rec = ref.is_recoverable(cars, repaired["agents"], repaired["agents"], obstacles, horizon)
+        for kind, source, ok in ((True, repaired, rec), (False, pool, rec0)):
+            have = sum(len(part["agents"]) for part in kept[kind])
+            rows = np.flatnonzero(ok.all(axis=-1) == kind)[: want[kind] - have]
+            kept[kind].append({key: val[rows] for key, val in source.items()})
+        if all(sum(len(p["agents"]) for p in kept[k]) == want[k] for k in want):
+            break
+    parts = kept[True] + kept[False]
+    states = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    order = np.random.default_rng(seed).permutation(count)
+    return {key: val[order] for key, val in states.items()}
+
+
+def _candidate_states(seed: int, n: int, m: int, count: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    clear = CarWorld().agent_clearance
+    obstacles = rng.uniform(-0.8, 0.8, (count, m, 2))
+    pos = np.zeros((count, n, 2))
+    for b in range(count):
+        for i in range(n):
+            while True:
+                p = rng.uniform(-0.8, 0.8, 2)
+                others = np.concatenate([pos[b, :i], obstacles[b]])
+                if np.all(np.linalg.norm(others - p, axis=-1) >= clear):
+                    break
+            pos[b, i] = p
+    kind = rng.uniform(size=(count, n))
+    speed = np.where(kind < 0.25, 0.0, np.where(kind < 0.3, 3.0, rng.uniform(0, 1.5, (count, n))))
+    others = np.concatenate([pos[:, None, :, :].repeat(n, 1), obstacles[:, None].repeat(n, 1)], 2)
+    rel = others - pos[:, :, None, :]  # (B, N, N + M, 2)
+    dist = np.linalg.norm(rel, axis=-1) + np.eye(n, n + m)[None] * 1e9
+    near = np.take_along_axis(rel, dist.argmin(-1)[..., None, None], axis=2)[:, :, 0]
+    aim = np.arctan2(near[..., 1], near[..., 0]) + rng.normal(0, 0.3, (count, n))
+    heading = np.where(rng.uniform(size=(count, n)) < 0.5, aim, rng.uniform(-np.pi, np.pi))
+    agents = np.stack([pos[..., 0], pos[..., 1], speed, heading], axis=-1)
+    proposed = np.stack(
+        [rng.uniform(-2, 2, (count, n)), rng.uniform(-1.2, 1.2, (count, n))], axis=-1
+    )
+    broken = rng.uniform(size=(count, n)) < 0.05
+    proposed[broken, rng.integers(0, 2)] = rng.choice([np.nan, np.inf, -np.inf])
+    f32 = np.float32
+    return {
+        "agents": agents.astype(f32),
+        "goals": rng.uniform(-0.9, 0.9, (count, n, 2)).astype(f32),
+        "obstacles": obstacles.astype(f32),
+        "proposed": proposed.astype(f32),
+    }
+
+
+def as_state(agents: jax.Array, goals: jax.Array, obstacles: jax.Array) -> CarState:
+    return CarState(
+        agents=agents,
+        goals=goals,
+        obstacles=obstacles,
+        t=jnp.asarray(0, jnp.int32),
+        invalid_action=jnp.zeros(agents.shape[0], bool),
+    )
+
+
+@functools.cache
+def batched_decisions(n: int, m: int, safety: str, methods: tuple[str, ...]) -> Callable:
+    """One compiled program: every method in `methods`, vmapped over a batch of states."""
+    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety)
+    shields = {name: Shield(world, method=name) for name in methods}
+
+    def decide(agents, goals, obstacles, proposed):
+        state = as_state(agents, goals, obstacles)
+        out = {}
+        for name, sh in shields.items():
+            actions, info = sh(state, proposed)
+            out[name] = {"actions": actions, **vars(info)}
+        return out
+
+    return jax.jit(jax.vmap(decide))
+
+
+def run_jax(states: dict[str, np.ndarray], safety: str, methods: tuple[str, ...]) -> dict:
+    n, m = states["agents"].shape[1], states["obstacles"].shape[1]
+    fn = batched_decisions(n, m, safety, methods)
+    out = fn(states["agents"], states["goals"], states["obstacles"], states["proposed"])
+    return jax.tree.map(np.asarray, out)
+
+
+def run_reference(states: dict[str, np.ndarray], safety: str, algorithm: Callable) -> list:
+    n, m = states["agents"].shape[1], states["obstacles"].shape[1]
+    world = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
+    horizon = CarWorld().recovery_horizon
+    gens = (
+        algorithm(world, x, u) for x, u in zip(states["agents"], states["proposed"], strict=True)
+    )
+    return ref.decide(world, gens, states["obstacles"], horizon)
+
+
+# --------------------------------------------------------------------------- parity
+
+
+INTERVENED: dict[tuple[int, str], float] = {}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize("n", [2, 3, 4, 6])
+def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) -> None:
+    states = random_states(seed=n, n=n, m=OBSTACLES, count=PARITY_STATES)
+    got = run_jax(states, safety, ("none", "naive", "mamps"))
+    want_mamps = run_reference(states, safety, ref.mamps)
+    want_naive = run_reference(states, safety, ref.naive)
+    backup = np.broadcast_to(np.float32([-1.0, 0.0]), (n, 2))
+    diverged = 0
+    for k in range(PARITY_STATES):
+        g = {name: {key: val[k] for key, val in got[name].items()} for name in got}
+        if want_mamps[k] == ref.DIVERGES:
+            diverged += 1
+            assert not g["mamps"]["certified"]
+            assert not g["mamps"]["use_learned"].any()
+            np.testing.assert_array_equal(g["mamps"]["actions"], backup)
+        else:
+            b, actions, checks = want_mamps[k]
+            assert g["mamps"]["certified"], k
+            np.testing.assert_array_equal(g["mamps"]["use_learned"], b, err_msg=f"state {k}")
+            np.testing.assert_array_equal(g["mamps"]["actions"], actions, err_msg=f"state {k}")
+            assert g["mamps"]["iterations"] == checks, k
+        assert 1 <= g["mamps"]["iterations"] <= n + 1
+        b, actions, certified = want_naive[k]
+        np.testing.assert_array_equal(g["naive"]["use_learned"], b, err_msg=f"state {k}")
+        np.testing.assert_array_equal(g["naive"]["actions"], actions, err_msg=f"state {k}")
+        assert g["naive"]["certified"] == certified, k
+        np.testing.assert_array_equal(g["none"]["actions"], states["proposed"][k])
+    # the decisions are not trivial: MAMPS intervenes often, partially, and sometimes fails
+    intervened = ~got["mamps"]["use_learned"].all(axis=1)
+    partial = got["mamps"]["use_learned"].any(axis=1) & intervened
+    INTERVENED[n, safety] = float(intervened.mean())
+    print(
+        f"N={n} {safety}: MAMPS intervened in {intervened.mean():.1%} of states, partially in "
+        f"{partial.mean():.1%}; all-backup failed in {diverged / PARITY_STATES:.1%}"
+    )
+    assert 0.15 < intervened.mean() < 0.9
+    assert partial.mean() > 0.05
+    assert 0 < diverged < 0.2 * PARITY_STATES
+    # the ordering of the methods where both certify
+    kept = {name: got[name]["use_learned"].sum(axis=1) for name in ("naive", "mamps")}
+    both = got["naive"]["certified"] & got["mamps"]["certified"]
+    assert (kept["mamps"][both] >= kept["naive"][both]).all()
+
+
+@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(n: int, safety: str) -> None:
+    states = random_states(seed=100 + n, n=n, m=OBSTACLES, count=300)
+    got = run_jax(states, safety, ("mamps", "exact"))
+    want = run_reference(states, safety, ref.exact)
+    for k, (b, actions, certified) in enumerate(want):
+        assert got["exact"]["certified"][k] == certified, k
+        np.testing.assert_array_equal(got["exact"]["use_learned"][k], b, err_msg=f"state {k}")
+        np.testing.assert_array_equal(got["exact"]["actions"][k], actions, err_msg=f"state {k}")
+    assert (got["exact"]["iterations"] == 2**n).all()
+    both = got["exact"]["certified"] & got["mamps"]["certified"]
+    kept_exact = got["exact"]["use_learned"].sum(axis=1)
+    kept_mamps = got["mamps"]["use_learned"].sum(axis=1)
+    assert (kept_exact[both] >= kept_mamps[both]).all()
+    assert (got["exact"]["certified"] >= got["mamps"]["certified"]).all()
+
+
+def test_exact_configuration_order_is_documented_rule() -> None:
+    for n in (1, 2, 3, 5):
+        got = shield.exact_configurations(n)
+        assert got.shape == (2**n, n)
+        np.testing.assert_array_equal(got, np.array(ref.exact_order(n)))
+        assert not got[-1].any() and got[0].all()
+
+
+# --------------------------------------------------------------------------- Algorithm 2
+
+
+def full_length_check(world: CarWorld, state: CarState, horizon: int) -> jax.Array:
+    """Algorithm 2 without the early exit: all horizon - 1 steps, always."""
+
+    def body(carry, _):
+        x, safe, rec = carry
+        nxt = world.step(x, world.backup(x))
+        safe = safe & world.safe_step(x, nxt)
+        return (nxt, safe, rec | (safe & world.stable(nxt))), None
+
+    safe0 = world.safe(state)
+    init = (state, safe0, safe0 & world.stable(state))
+    (_, _, rec), _ = jax.lax.scan(body, init, None, length=horizon - 1)
+    return rec
+
+
+@pytest.mark.parametrize("safety", MODES)
+def test_is_recoverable_early_exit_equals_full_length_and_reference(safety: str) -> None:
+    n, m = 4, OBSTACLES
+    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety)
+    states = random_states(seed=7, n=n, m=m, count=400)
+    batch = jax.vmap(as_state)(states["agents"], states["goals"], states["obstacles"])
+    cars = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
+    for horizon in (1, 2, 40, 120, 121):
+        fast = jax.jit(jax.vmap(lambda s, h=horizon: is_recoverable(world, s, h)))(batch)
+        full = jax.jit(jax.vmap(lambda s, h=horizon: full_length_check(world, s, h)))(batch)
+        np.testing.assert_array_equal(fast, full)
+        lit = ref.is_recoverable(
+            cars, states["agents"], states["agents"], states["obstacles"], horizon
+        )
+        np.testing.assert_array_equal(fast, lit)
+    assert 0.5 < np.asarray(fast).mean() < 1  # a mix of recoverable and not
+
+
+def test_default_horizon_is_the_fewest_states_that_stop_a_car_at_max_speed() -> None:
+    world = CarWorld(n_agents=1, n_obstacles=0)
+    assert world.recovery_horizon == 121  # 120 float32 braking steps from 3.0, plus x_0
+    assert Shield(world).horizon == 121
+    assert Shield(world, horizon=120).horizon == 120
+    state = world.make_state(np.array([[0.0, 0.0, 3.0, 0.0]]), np.zeros((1, 2)), np.zeros((0, 2)))
+    flat_out = jnp.asarray([[1.0, 0.0]])  # keeps v = 3.0 in the next state
+    for horizon, kept in ((121, True), (120, False)):
+        _, info = Shield(world, horizon=horizon)(state, flat_out)
+        assert bool(info.use_learned[0]) == kept
+        assert bool(info.certified)
+
+
+# --------------------------------------------------------------------------- Theorem 1
+
+STEPS = 300
+EPISODES = 8
+
+
+def world_for(n: int) -> CarWorld:
+    return CarWorld(n_agents=n, n_obstacles=OBSTACLES, arena_half_width=1.0 if n <= 4 else 1.3)
+
+
+def policies(world: CarWorld, state: CarState, key: jax.Array, which: jax.Array) -> jax.Array:
+    """0 random, 1 adversarial (full throttle at the nearest other agent), 2 adversarial + NaN."""
+    n = world.n_agents
+    k_accel, k_steer, k_nan = jax.random.split(key, 3)
+    accel = jax.random.uniform(k_accel, (n,), minval=-0.5, maxval=1.5)
+    random = jnp.stack([accel, jax.random.uniform(k_steer, (n,), minval=-1.0, maxval=1.0)], -1)
+    p = state.positions
+    d = jnp.sum((p[None] - p[:, None]) ** 2, -1) + jnp.eye(n) * 1e9
+    target = p[jnp.argmin(d, axis=1)] - p
+    turn = jnp.arctan2(target[:, 1], target[:, 0]) - state.headings
+    turn = jnp.arctan2(jnp.sin(turn), jnp.cos(turn))
+    adversarial = jnp.stack([jnp.full(n, 5.0), 3.0 * turn], axis=-1)  # beyond the action box
+    nan = jnp.where(jax.random.uniform(k_nan, (n, 1)) < 0.3, jnp.nan, adversarial)
+    return jnp.select([which == 0, which == 1], [random, adversarial], nan)
+
+
+@functools.cache
+def episodes(n: int) -> Callable:
+    """keys (E,), policy id -> per-episode (shielded unsafe, all certified, unshielded unsafe)."""
+    world = world_for(n)
+    sh = Shield(world, method="mamps")
+
+    def one(key, which):
+        start = world.reset(key)
+
+        def shielded(state, t):
+            proposed = policies(world, state, jax.random.fold_in(key, t), which)
+            actions, info = sh(state, proposed)
+            nxt = world.step(state, actions)
+            return nxt, (world.safe_step(state, nxt), info.certified)
+
+        def unshielded(state, t):
+            nxt = world.step(state, policies(world, state, jax.random.fold_in(key, t), which))
+            return nxt, world.safe_step(state, nxt)
+
+        _, (safe, certified) = jax.lax.scan(shielded, start, jnp.arange(STEPS))
+        _, free = jax.lax.scan(unshielded, start, jnp.arange(STEPS))
+        return ~safe.all(), certified.all(), ~free.all()
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [2, 3, 4, 8])
+@settings(max_examples=4, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31 - 1), which=st.sampled_from([0, 1, 2]))
+def test_theorem_1_shielded_episodes_are_never_unsafe(n: int, seed: int, which: int) -> None:
+    keys = jax.random.split(jax.random.key(seed), EPISODES)
+    unsafe, certified, _ = jax.tree.map(np.asarray, episodes(n)(keys, which))
+    assert not unsafe.any()
+    assert certified.all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [2, 3, 4, 8])
+def test_the_same_policies_collide_without_the_shield(n: int) -> None:
+    keys = jax.random.split(jax.random.key(1), EPISODES)
+    for which in (0, 1, 2):
+        unsafe, certified, free_unsafe = jax.tree.map(np.asarray, episodes(n)(keys, which))
+        assert free_unsafe.any(), which
+        assert not unsafe.any() and certified.all()
+
+
+# --------------------------------------------------------------------------- Fig. 2
+
+
+@pytest.mark.parametrize("safety", MODES)
+def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str) -> None:
+    world = CarWorld(n_agents=3, n_obstacles=3, safety=safety)
+    state, proposed = scenarios.fig2_state(world), scenarios.fig2_actions(world)
+    backup = world.backup(state)
+    assert world.safe(state).all()
+    # the configurations MAMPS walks through, checked one by one with the `none` method
+    # (b, eta restricted to the agents b keeps learned); in the second the middle car, braking,
+    # is run into by the right one (both are in that contact, but only the right is learned)
+    walk = [([1, 1, 1], [1, 0, 1]), ([1, 0, 1], [1, 0, 0]), ([1, 0, 0], [1, 0, 0])]
+    sh_none = Shield(world, "none")
+    for b, eta in walk:
+        b = np.array(b, bool)
+        _, info = sh_none(state, jnp.where(b[:, None], proposed, backup))
+        np.testing.assert_array_equal(info.recoverable & b, np.array(eta, bool))
+        assert bool(info.certified) == (b.sum() == 1)
+    actions, info = Shield(world, "naive")(state, proposed)
+    assert not info.use_learned.any() and info.certified
+    np.testing.assert_array_equal(actions, backup)
+    actions, info = Shield(world, "mamps")(state, proposed)
+    np.testing.assert_array_equal(info.use_learned, [True, False, False])
+    assert info.certified and info.iterations == 3
+    np.testing.assert_array_equal(actions, jnp.stack([proposed[0], backup[1], backup[2]]))
+    _, info = Shield(world, "exact")(state, proposed)
+    np.testing.assert_array_equal(info.use_learned, [True, False, False])
+
+
+def test_fig2_rejects_other_worlds() -> None:
+    with pytest.raises(ValueError, match="n_agents=3"):
+        scenarios.fig2_state(CarWorld(n_agents=4))
+
+
+# --------------------------------------------------------------------------- edge cases
+
+
+def irrecoverable_starts() -> list[tuple[CarWorld, CarState]]:
+    world = CarWorld(n_agents=3, n_obstacles=1)
+    goals = np.zeros((3, 2))
+    overlap = world.make_state(
+        np.array([[0.0, 0.0, 0.0, 0.0], [0.05, 0.0, 0.0, 0.0], [0.6, 0.6, 0.0, 0.0]]),
+        goals,
+        np.array([[-0.7, -0.7]]),
+    )
+    rushing = world.make_state(
+        np.array([[0.0, 0.0, 3.0, 0.0], [-0.6, 0.6, 0.0, 0.0], [0.6, 0.6, 1.0, 1.0]]),
+        goals,
+        np.array([[0.4, 0.0]]),  # 0.4 ahead of a car that needs 1.8 to stop
+    )
+    return [(world, overlap), (world, rushing)]
+
+
+@pytest.mark.parametrize("case", [0, 1])
+@pytest.mark.parametrize("method", ["naive", "mamps", "exact"])
+def test_irrecoverable_start_returns_backup_uncertified(case: int, method: str) -> None:
+    world, state = irrecoverable_starts()[case]
+    proposed = jnp.asarray([[1.0, 0.0]] * 3)  # straight on: only braking could help, too late
+    actions, info = jax.jit(Shield(world, method))(state, proposed)
+    assert not info.certified
+    assert not info.use_learned.any()
+    np.testing.assert_array_equal(actions, world.backup(state))
+    assert info.iterations <= (8 if method == "exact" else 3 + 1)
+    assert not info.recoverable.all()
+
+
+def test_nan_proposal_gets_the_backup_and_out_of_range_is_simulated_clipped() -> None:
+    world = CarWorld(n_agents=3, n_obstacles=1)
+    state = world.make_state(
+        np.array([[0.0, 0.0, 1.0, 0.0], [-0.6, 0.6, 0.5, 0.0], [0.6, 0.6, 1.0, 1.0]]),
+        np.zeros((3, 2)),
+        np.array([[-0.7, -0.7]]),
+    )
+    sh = jax.jit(Shield(world, "mamps"))
+    wild = jnp.asarray([[7.0, 3.0], [-4.0, -2.0], [0.3, 0.1]])
+    actions, info = sh(state, wild)
+    clipped_actions, clipped_info = sh(
+        state, jnp.clip(wild, -jnp.asarray([1, math.pi / 4]), jnp.asarray([1, math.pi / 4]))
+    )
+    np.testing.assert_array_equal(info.use_learned, clipped_info.use_learned)
+    assert info.use_learned.all() and info.certified
+    np.testing.assert_array_equal(actions, wild)  # returned as proposed; the world clips
+    assert not np.array_equal(clipped_actions, actions)
+    actions, info = sh(state, wild.at[1, 0].set(jnp.nan))
+    np.testing.assert_array_equal(info.use_learned, [True, False, True])
+    assert info.certified and info.iterations == 2
+    np.testing.assert_array_equal(actions[1], world.backup(state)[1])
+    actions, info = Shield(world, "none")(state, wild.at[1, 0].set(jnp.nan))
+    assert not info.recoverable[1] and not info.certified
+    assert jnp.isnan(actions[1, 0])  # `none` hands the proposal on unchanged
+
+
+def test_shield_is_jittable_and_vmappable_over_states() -> None:
+    world = CarWorld(n_agents=3)
+    sh = Shield(world)
+    keys = jax.random.split(jax.random.key(0), 5)
+    states = jax.vmap(world.reset)(keys)
+    proposed = jnp.ones((5, 3, 2))
+    actions, info = jax.jit(jax.vmap(sh))(states, proposed)
+    assert actions.shape == (5, 3, 2) and info.use_learned.shape == (5, 3)
+    assert info.certified.shape == (5,) and info.iterations.dtype == jnp.int32
+    one, one_info = jax.jit(sh)(jax.tree.map(lambda x: x[2], states), proposed[2])
+    np.testing.assert_array_equal(one, actions[2])
+    np.testing.assert_array_equal(one_info.use_learned, info.use_learned[2])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"method": "greedy"}, "method='greedy' is unknown"),
+        ({"horizon": 0}, "horizon=0 is invalid"),
+        ({"horizon": -3}, "horizon=-3 is invalid"),
+        ({"horizon": 2.5}, "horizon=2.5 is invalid"),
+        ({"horizon": True}, "horizon=True is invalid"),
+    ],
+)
+def test_bad_arguments_raise_before_compiling(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Shield(CarWorld(), **kwargs)
+
+
+def test_exact_refuses_too_many_agents_and_wrong_shapes_are_refused() -> None:
+    big = CarWorld(n_agents=shield.EXACT_MAX_AGENTS + 1, n_obstacles=0, arena_half_width=3.0)
+    with pytest.raises(ValueError, match="N <= 12"):
+        Shield(big, method="exact")
+    with pytest.raises(ValueError, match="does not implement"):
+        Shield(object())  # type: ignore[arg-type]
+    world = CarWorld(n_agents=3)
+    with pytest.raises(ValueError, match="proposed has shape"):
+        Shield(world)(world.reset(jax.random.key(0)), jnp.zeros((2, 2)))
+
+
+def test_shield_depends_on_the_protocol_only() -> None:
+    tree = ast.parse(inspect.getsource(shield))
+    imported = {
+        alias.name if isinstance(node, ast.Import) else node.module
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Import | ast.ImportFrom)
+        for alias in node.names
+    }
+    assert "mamps.cars" not in imported and "mamps" not in imported
+    assert "mamps.system" in imported
