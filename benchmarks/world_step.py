@@ -3,7 +3,7 @@
 Run: `.venv/bin/python benchmarks/world_step.py [--steps-b1 N] [--steps-b1024 N]`.
 
 Both sides advance the same start states with the same pre-drawn actions (float32), and the
-script checks that they end in the same place before it prints a markdown table. Each time is
+script checks that they agree over the first steps before it prints a markdown table. Each time is
 the best of `--repeats` runs after a warm-up (JAX's includes no compilation).
 Targets (issue 2): at least 10x the NumPy step at batch 1 and 3x at batch 1024.
 """
@@ -21,6 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mamps import CarState, CarWorld
+
+CHECK_STEPS = 200
+"""Steps over which JAX and NumPy must agree to 1e-4 before anything is timed."""
 
 
 def numpy_step(world: CarWorld, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -81,17 +84,17 @@ def measure(world: CarWorld, batch: int, steps: int, repeats: int) -> dict[str, 
     agents_np = np.asarray(state.agents, np.float32)
 
     rollout = jax_rollout(world, batched)
+    # Same physics first: compare the first CHECK_STEPS steps (float32 rounding differences
+    # grow along long rollouts, so the full length is no fair test of agreement).
+    check = min(steps, CHECK_STEPS)
+    got = np.asarray(rollout(state, actions[:check]).agents)
+    diff = float(np.max(np.abs(got - numpy_rollout(world, agents_np, actions_np[:check]))))
+    if not diff < 1e-4:
+        raise AssertionError(f"JAX and NumPy rollouts disagree by {diff} at batch {batch}.")
     t_jax = best_time(lambda: rollout(state, actions), repeats)
     t_np = best_time(lambda: numpy_rollout(world, agents_np, actions_np), repeats)
-    diff = np.max(
-        np.abs(
-            np.asarray(rollout(state, actions).agents) - numpy_rollout(world, agents_np, actions_np)
-        )
-    )
-    if not diff < 1e-3:
-        raise AssertionError(f"JAX and NumPy rollouts disagree by {diff} at batch {batch}.")
     total = batch * steps
-    return {"jax": total / t_jax, "numpy": total / t_np, "diff": float(diff)}
+    return {"jax": total / t_jax, "numpy": total / t_np, "diff": diff}
 
 
 def main() -> None:
@@ -119,7 +122,8 @@ def main() -> None:
             f"| {batch} | {r['jax']:,.0f} | {r['numpy']:,.0f} | {ratio:.1f}x | {target:.0f}x "
             f"| {'yes' if ratio >= target else 'no'} |"
         )
-    print(f"\nJAX and NumPy final states agree to {max(r['diff'] for _, r, _ in rows):.1e}.")
+    worst = max(r["diff"] for _, r, _ in rows)
+    print(f"\nJAX and NumPy agree to {worst:.1e} over the first {CHECK_STEPS} steps.")
 
 
 if __name__ == "__main__":
