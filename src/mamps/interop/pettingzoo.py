@@ -98,6 +98,7 @@ class _CarParallelEnv:
         from gymnasium import spaces
 
         self.world = world
+        self.metadata = {**self.metadata, "render_fps": round(1 / world.dt)}
         self.shield = shield
         self.render_mode = render_mode
         self.possible_agents = [f"agent_{i}" for i in range(world.n_agents)]
