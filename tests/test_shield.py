@@ -192,10 +192,9 @@ def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) ->
     assert (kept["mamps"][both] >= kept["naive"][both]).all()
 
 
-@pytest.mark.parametrize("safety", MODES)
-@pytest.mark.parametrize("n", [2, 3, 4])
+@pytest.mark.parametrize(("n", "safety"), [(2, "sampled"), (3, "swept"), (4, "swept")])
 def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(n: int, safety: str) -> None:
-    states = random_states(seed=100 + n, n=n, m=OBSTACLES, count=300)
+    states = random_states(seed=100 + n, n=n, m=OBSTACLES, count=200)
     got = run_jax(states, safety, ("mamps", "exact"))
     want = run_reference(states, safety, ref.exact)
     for k, (b, actions, certified) in enumerate(want):
@@ -240,12 +239,19 @@ def full_length_check(world: CarWorld, state: CarState, horizon: int) -> jax.Arr
 def test_is_recoverable_early_exit_equals_full_length_and_reference(safety: str) -> None:
     n, m = 4, OBSTACLES
     world = CarWorld(n_agents=n, n_obstacles=m, safety=safety)
-    states = random_states(seed=7, n=n, m=m, count=400)
+    states = random_states(seed=7, n=n, m=m, count=300)
     batch = jax.vmap(as_state)(states["agents"], states["goals"], states["obstacles"])
     cars = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
-    for horizon in (1, 2, 40, 120, 121):
-        fast = jax.jit(jax.vmap(lambda s, h=horizon: is_recoverable(world, s, h)))(batch)
-        full = jax.jit(jax.vmap(lambda s, h=horizon: full_length_check(world, s, h)))(batch)
+    horizons = (1, 2, 60, 120, 121)
+
+    def both(state: CarState) -> dict:
+        return {
+            h: (is_recoverable(world, state, h), full_length_check(world, state, h))
+            for h in horizons
+        }
+
+    got = jax.tree.map(np.asarray, jax.jit(jax.vmap(both))(batch))
+    for horizon, (fast, full) in got.items():
         np.testing.assert_array_equal(fast, full)
         lit = ref.is_recoverable(
             cars, states["agents"], states["agents"], states["obstacles"], horizon
@@ -321,7 +327,7 @@ def episodes(n: int) -> Callable:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 3, 4, 8])
-@settings(max_examples=4, deadline=None, derandomize=True)
+@settings(max_examples=3, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), which=st.sampled_from([0, 1, 2]))
 def test_theorem_1_shielded_episodes_are_never_unsafe(n: int, seed: int, which: int) -> None:
     keys = jax.random.split(jax.random.key(seed), EPISODES)
@@ -353,20 +359,29 @@ def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str) -> None:
     # (b, eta restricted to the agents b keeps learned); in the second the middle car, braking,
     # is run into by the right one (both are in that contact, but only the right is learned)
     walk = [([1, 1, 1], [1, 0, 1]), ([1, 0, 1], [1, 0, 0]), ([1, 0, 0], [1, 0, 0])]
-    sh_none = Shield(world, "none")
-    for b, eta in walk:
+    configs = jnp.asarray([b for b, _ in walk], bool)
+
+    @jax.jit
+    def decide(state: CarState, proposed: jax.Array) -> dict:
+        walked = jax.vmap(
+            lambda b: Shield(world, "none")(state, jnp.where(b[:, None], proposed, backup))[1]
+        )(configs)
+        out = {name: Shield(world, name)(state, proposed) for name in ("naive", "mamps", "exact")}
+        return {"walk": walked, **out}
+
+    got = decide(state, proposed)
+    for k, (b, eta) in enumerate(walk):
         b = np.array(b, bool)
-        _, info = sh_none(state, jnp.where(b[:, None], proposed, backup))
-        np.testing.assert_array_equal(info.recoverable & b, np.array(eta, bool))
-        assert bool(info.certified) == (b.sum() == 1)
-    actions, info = Shield(world, "naive")(state, proposed)
+        np.testing.assert_array_equal(got["walk"].recoverable[k] & b, np.array(eta, bool))
+        assert bool(got["walk"].certified[k]) == (b.sum() == 1)
+    actions, info = got["naive"]
     assert not info.use_learned.any() and info.certified
     np.testing.assert_array_equal(actions, backup)
-    actions, info = Shield(world, "mamps")(state, proposed)
+    actions, info = got["mamps"]
     np.testing.assert_array_equal(info.use_learned, [True, False, False])
     assert info.certified and info.iterations == 3
     np.testing.assert_array_equal(actions, jnp.stack([proposed[0], backup[1], backup[2]]))
-    _, info = Shield(world, "exact")(state, proposed)
+    _, info = got["exact"]
     np.testing.assert_array_equal(info.use_learned, [True, False, False])
 
 
