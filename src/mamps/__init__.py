@@ -4,7 +4,18 @@ from mamps import render
 from mamps.cars import CarState, CarWorld
 from mamps.interop.pettingzoo import pettingzoo_env
 from mamps.maddpg.policy import load_policy
+from mamps.shield import Shield, ShieldInfo, is_recoverable
 from mamps.system import MultiAgentSystem
 
-__all__ = ["CarState", "CarWorld", "MultiAgentSystem", "load_policy", "pettingzoo_env", "render"]
+__all__ = [
+    "CarState",
+    "CarWorld",
+    "MultiAgentSystem",
+    "Shield",
+    "ShieldInfo",
+    "is_recoverable",
+    "load_policy",
+    "pettingzoo_env",
+    "render",
+]
 __version__ = "0.1.0"
