@@ -1,0 +1,236 @@
+"""Shield decision latency and throughput, next to the literal NumPy transcription.
+
+Run: `.venv/bin/python benchmarks/shield.py [--calls N] [--quick]`.
+
+States are realistic mid-episode states: episodes from `world.reset` driven by a noisy
+goal-seeking policy under the MAMPS shield, sampled every few steps after the first 20, so the
+cars move at varied speeds among each other (the script prints their speed profile and how
+often MAMPS intervenes on them). The proposed actions are the policy's at those states.
+
+Before anything is timed, the JAX decisions are compared with tests/reference_shield.py
+(Algorithm 1 line by line in NumPy) on the N=4 states. Latencies are per decision: one
+jit-compiled call on one state, `block_until_ready`, cycling through the states; median and
+p99 over `--calls` calls after a warm-up. By default the process runs with JAX's CPU async
+dispatch off (`jax_cpu_enable_async_dispatch=False`), which we measured to cut batch-1
+latency by ~2x on a loaded 2-core machine; one row repeats the headline number in a child
+process with JAX's default (async on) for comparison.
+
+Targets (issue 3): median <= 50 us at N=4, M=4 (batch 1) and >= 100x the NumPy version;
+<= 2 ms per decision at N=64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mamps import CarState, CarWorld, Shield
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+import reference_shield as ref  # noqa: E402  (the tests' literal transcription)
+
+WARMUP_STEPS = 20
+"""Episode steps before the first sampled state."""
+
+
+def seek(world: CarWorld, state: CarState, key: jax.Array) -> jax.Array:
+    """A noisy goal-seeking policy: steer at the goal, speed up when far, brake when near."""
+    to_goal = state.goals - state.positions
+    dist = jnp.linalg.norm(to_goal, axis=-1)
+    err = jnp.arctan2(to_goal[:, 1], to_goal[:, 0]) - state.headings
+    err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
+    accel = jnp.where(dist > 0.3, 1.0, -1.0) * world.max_accel
+    noise = jax.random.normal(key, (world.n_agents, 2)) * jnp.asarray([0.5, 0.3])
+    return jnp.stack([accel, 2.0 * err], axis=-1) + noise
+
+
+def mid_episode_states(
+    world: CarWorld, episodes: int, steps: int, every: int, seed: int = 0
+) -> tuple[CarState, jax.Array]:
+    """Batched (states, proposed) sampled every `every` steps after WARMUP_STEPS."""
+    shield = Shield(world, "mamps")
+
+    def run(key: jax.Array) -> tuple[CarState, jax.Array]:
+        def body(state: CarState, k: jax.Array) -> tuple[CarState, tuple[CarState, jax.Array]]:
+            proposed = seek(world, state, k)
+            actions, _ = shield(state, proposed)
+            return world.step(state, actions), (state, proposed)
+
+        keys = jax.random.split(key, steps + 1)
+        _, (states, proposed) = jax.lax.scan(body, world.reset(keys[0]), keys[1:])
+        return states, proposed
+
+    states, proposed = jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(seed), episodes))
+    pick = slice(WARMUP_STEPS, steps, every)
+    states, proposed = jax.tree.map(lambda x: x[:, pick], (states, proposed))
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), (states, proposed))
+
+
+def describe(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
+    _, info = jax.jit(jax.vmap(Shield(world, "mamps")))(states, proposed)
+    v = np.asarray(states.agents[..., 2])
+    intervened = ~np.asarray(info.use_learned).all(axis=1)
+    return (
+        f"{len(v)} states, speed mean {v.mean():.2f} / p90 {np.quantile(v, 0.9):.2f} / max "
+        f"{v.max():.2f}, {np.mean(v > 0):.0%} of cars moving; MAMPS intervenes on "
+        f"{intervened.mean():.0%}, {np.asarray(info.iterations).mean():.2f} checks/decision"
+    )
+
+
+def latency_us(fn, states: CarState, proposed: jax.Array, calls: int) -> tuple[float, float]:
+    """Median and p99 of single-state calls, cycling through the states."""
+    count = len(proposed)
+    one = [jax.tree.map(lambda x, i=i: x[i], states) for i in range(count)]
+    props = [proposed[i] for i in range(count)]
+    for i in range(min(count, 50)):
+        jax.block_until_ready(fn(one[i], props[i]))
+    times = np.empty(calls)
+    for k in range(calls):
+        i = k % count
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(one[i], props[i]))
+        times[k] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6), float(np.quantile(times, 0.99) * 1e6)
+
+
+def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, count: int) -> float:
+    """Median per-decision time of the literal NumPy Algorithm 1 (full-length checks)."""
+    cars = ref.Cars(world.n_agents, world.n_obstacles, swept=world.safety == "swept")
+    agents, obstacles = np.asarray(states.agents), np.asarray(states.obstacles)
+    props = np.asarray(proposed)
+    times = []
+    for i in range(count):
+        t0 = time.perf_counter()
+        ref.decide(cars, [ref.mamps(cars, agents[i], props[i])], obstacles[i : i + 1],
+                   world.recovery_horizon)  # fmt: skip
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def check_parity(world: CarWorld, states: CarState, proposed: jax.Array) -> int:
+    """Decisions of the JAX shield and the literal transcription agree on every state."""
+    actions, info = jax.jit(jax.vmap(Shield(world, "mamps")))(states, proposed)
+    cars = ref.Cars(world.n_agents, world.n_obstacles, swept=world.safety == "swept")
+    agents, props = np.asarray(states.agents), np.asarray(proposed)
+    gens = [ref.mamps(cars, agents[i], props[i]) for i in range(len(props))]
+    want = ref.decide(cars, gens, np.asarray(states.obstacles), world.recovery_horizon)
+    for i, w in enumerate(want):
+        assert w != ref.DIVERGES and bool(info.certified[i]), i
+        np.testing.assert_array_equal(np.asarray(info.use_learned[i]), w[0])
+        np.testing.assert_array_equal(np.asarray(actions[i]), w[1])
+    return len(want)
+
+
+@dataclasses.dataclass
+class Table:
+    rows: list[tuple[str, str, str, str]] = dataclasses.field(default_factory=list)
+
+    def add(self, what: str, jax_value: str, numpy_value: str = "", note: str = "") -> None:
+        self.rows.append((what, jax_value, numpy_value, note))
+        print(f"  {what}: {jax_value} {numpy_value} {note}", file=sys.stderr, flush=True)
+
+    def show(self) -> None:
+        print("| measurement | JAX shield | literal NumPy | note |")
+        print("|---|---|---|---|")
+        for row in self.rows:
+            print("| " + " | ".join(row) + " |")
+
+
+def child_latency(calls: int) -> dict[str, float]:
+    """The headline latency in a fresh process with JAX's default (async dispatch on)."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--async-dispatch", "--calls", str(calls)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--calls", type=int, default=5000, help="timed calls per latency row")
+    parser.add_argument("--quick", action="store_true", help="skip N=64 and exact at N=8")
+    parser.add_argument("--async-dispatch", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    # Read when the CPU backend starts, so before any computation.
+    jax.config.update("jax_cpu_enable_async_dispatch", args.async_dispatch)
+
+    world4 = CarWorld(n_agents=4, n_obstacles=4)
+    states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
+    shield4 = Shield(world4, "mamps")
+    if args.async_dispatch:  # child process: only the headline number, as JSON
+        med, p99 = latency_us(jax.jit(shield4), states4, proposed4, args.calls)
+        print(json.dumps({"median": med, "p99": p99}))
+        return
+
+    print(f"# benchmarks/shield.py on {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs, jax {jax.__version__}, default horizon "
+          f"{world4.recovery_horizon}, swept safety", file=sys.stderr)  # fmt: skip
+    print(f"N=4 M=4 states: {describe(world4, states4, proposed4)}", file=sys.stderr)
+    checked = check_parity(world4, states4, proposed4)
+    print(f"parity with the literal transcription: {checked} decisions agree", file=sys.stderr)
+    table = Table()
+
+    med, p99 = latency_us(jax.jit(shield4), states4, proposed4, args.calls)
+    np_med = numpy_latency_us(world4, states4, proposed4, count=40)
+    note = f"{np_med / med:.0f}x faster; targets <= 50 us, >= 100x"
+    table.add("mamps N=4 M=4, batch 1, median / p99 (us)", f"{med:.1f} / {p99:.1f}",
+              f"{np_med:.0f} (median)", note)  # fmt: skip
+    child = child_latency(args.calls)
+    table.add("same, JAX default async dispatch (us)",
+              f"{child['median']:.1f} / {child['p99']:.1f}", "", "fresh process")  # fmt: skip
+    for method in ("naive", "none"):
+        m_med, m_p99 = latency_us(jax.jit(Shield(world4, method)), states4, proposed4, args.calls)
+        table.add(f"{method} N=4 M=4, batch 1 (us)", f"{m_med:.1f} / {m_p99:.1f}")
+
+    batch = 1024
+    big4, bigprop4 = mid_episode_states(world4, episodes=64, steps=180, every=10, seed=1)
+    big4, bigprop4 = jax.tree.map(lambda x: x[:batch], (big4, bigprop4))
+    batched = jax.jit(jax.vmap(shield4))
+    jax.block_until_ready(batched(big4, bigprop4))
+    best = min(_timed(batched, big4, bigprop4) for _ in range(5))
+    table.add(f"mamps N=4 M=4, batch {batch} (decisions/s)", f"{batch / best:,.0f}", "",
+              f"{best * 1e3:.1f} ms per batch")  # fmt: skip
+
+    sizes = [(16, 8, 1.6)] + ([] if args.quick else [(64, 16, 3.2)])
+    for n, m, half in sizes:
+        world = CarWorld(n_agents=n, n_obstacles=m, arena_half_width=half)
+        states, proposed = mid_episode_states(world, episodes=4, steps=120, every=10)
+        print(f"N={n} M={m} states: {describe(world, states, proposed)}", file=sys.stderr)
+        calls = max(200, args.calls // (4 if n <= 16 else 25))
+        med, p99 = latency_us(jax.jit(Shield(world, "mamps")), states, proposed, calls)
+        np_med = numpy_latency_us(world, states, proposed, count=5 if n <= 16 else 2)
+        note = "target <= 2 ms" if n == 64 else ""
+        table.add(f"mamps N={n} M={m} arena {half}, batch 1 (us)", f"{med:.0f} / {p99:.0f}",
+                  f"{np_med:.0f}", note)  # fmt: skip
+
+    for n in (4,) + (() if args.quick else (8,)):
+        world = CarWorld(n_agents=n, n_obstacles=4, arena_half_width=1.0 if n <= 4 else 1.2)
+        states, proposed = mid_episode_states(world, episodes=4, steps=120, every=10)
+        calls = max(200, args.calls // (5 if n <= 4 else 25))
+        med, p99 = latency_us(jax.jit(Shield(world, "exact")), states, proposed, calls)
+        table.add(f"exact N={n} M=4, batch 1 (us)", f"{med:.0f} / {p99:.0f}", "",
+                  f"{2**n} configurations per decision")  # fmt: skip
+    table.show()
+
+
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    main()
