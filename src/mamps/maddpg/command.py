@@ -21,6 +21,7 @@ def train_command(
     eval_episodes: int | None = None,
     progress: bool = True,
     max_minutes: float | None = None,
+    max_cpu_minutes: float | None = None,
 ) -> Path:
     """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
 
@@ -36,6 +37,8 @@ def train_command(
         eval_episodes: Held-out episodes per evaluation (default: the preset's).
         progress: Show the progress bar.
         max_minutes: Stop (checkpointed, resumable) after this many minutes of training.
+        max_cpu_minutes: Stop (checkpointed, resumable) after this much CPU time (all cores
+            together, counted across resumes).
     """
     from mamps.maddpg.run import train
 
@@ -50,7 +53,10 @@ def train_command(
     cfg = make_preset(preset, agents, **overrides)
     if max_minutes is not None and not max_minutes > 0:
         raise ValueError(f"--max-minutes {max_minutes!r} is invalid: it must be > 0.")
+    if max_cpu_minutes is not None and not max_cpu_minutes > 0:
+        raise ValueError(f"--max-cpu-minutes {max_cpu_minutes!r} is invalid: it must be > 0.")
     max_seconds = None if max_minutes is None else 60 * max_minutes
+    max_cpu_seconds = None if max_cpu_minutes is None else 60 * max_cpu_minutes
     state = train(
         world,
         cfg,
@@ -59,6 +65,7 @@ def train_command(
         force=force,
         progress=progress,
         max_seconds=max_seconds,
+        max_cpu_seconds=max_cpu_seconds,
     )
     print(f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {out}")
     return Path(out)

@@ -33,6 +33,7 @@ COLUMNS = (
     "env_steps",
     "updates",
     "wall_s",
+    "cpu_s",
     "steps_per_s",
     "critic_loss",
     "actor_loss",
@@ -124,6 +125,7 @@ class _Log:
         self.writer.writeheader()
         self.writer.writerows(rows)
         self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
+        self.cpu_offset = float(rows[-1]["cpu_s"] or 0) if rows else 0.0
         self.tb: Any = None
         try:
             from tensorboardX import SummaryWriter  # type: ignore[import-not-found]
@@ -187,11 +189,13 @@ def train(
     force: bool = False,
     progress: bool = True,
     max_seconds: float | None = None,
+    max_cpu_seconds: float | None = None,
 ) -> TrainState:
     """Train MADDPG on `world` with `cfg`, writing the run into `out`; returns the final state.
 
-    With `max_seconds`, training stops early (checkpointed, resumable) once this session has
-    run that long.
+    With `max_seconds` (wall clock, this session) or `max_cpu_seconds` (CPU time of this
+    process summed over its threads, across resumed sessions), training stops early,
+    checkpointed and resumable.
     """
     from tqdm import tqdm
 
@@ -209,6 +213,7 @@ def train(
         _next(steps, every) for every in (LOG_EVERY, cfg.eval_every, cfg.checkpoint_every)
     )
     window, start, start_steps = _Window(), time.perf_counter(), steps
+    cpu_start = time.process_time()
     bar = tqdm(
         total=cfg.total_steps,
         initial=min(steps, cfg.total_steps),
@@ -229,7 +234,10 @@ def train(
             window.add(metrics)
             steps = int(state.env_steps)
             bar.update(cfg.steps_per_iter)
-            out_of_time = max_seconds is not None and time.perf_counter() - start > max_seconds
+            cpu = log.cpu_offset + time.process_time() - cpu_start
+            out_of_time = (
+                max_seconds is not None and time.perf_counter() - start > max_seconds
+            ) or (max_cpu_seconds is not None and cpu > max_cpu_seconds)
             last = steps >= cfg.total_steps or out_of_time
             if steps >= next_log or steps >= next_eval or last:
                 elapsed = time.perf_counter() - start
@@ -237,6 +245,7 @@ def train(
                     "env_steps": steps,
                     "updates": int(state.updates),
                     "wall_s": log.wall_offset + elapsed,
+                    "cpu_s": cpu,
                     "steps_per_s": (steps - start_steps) / max(elapsed, 1e-9),
                     **window.summary(),
                 }
