@@ -2,10 +2,10 @@
 
 Run: `.venv/bin/python benchmarks/shield.py [--calls N] [--quick]`.
 
-States are realistic mid-episode states: episodes from `world.reset` driven by a noisy
-goal-seeking policy under the MAMPS shield, sampled every few steps after the first 20, so the
-cars move at varied speeds among each other (the script prints their speed profile and how
-often MAMPS intervenes on them). The proposed actions are the policy's at those states.
+States are realistic mid-episode states: episodes from `world.reset` driven by a roaming
+policy (`wander`) under the MAMPS shield, sampled every 10 steps from step 20 on, so the cars
+move at varied speeds among each other (the script prints their speed profile and how often
+MAMPS intervenes on them). The proposed actions are the policy's at those states.
 
 Before anything is timed, the JAX decisions are compared with tests/reference_shield.py
 (Algorithm 1 line by line in NumPy) on the N=4 states. Latencies are per decision: one
@@ -44,15 +44,13 @@ WARMUP_STEPS = 20
 """Episode steps before the first sampled state."""
 
 
-def seek(world: CarWorld, state: CarState, key: jax.Array) -> jax.Array:
-    """A noisy goal-seeking policy: steer at the goal, speed up when far, brake when near."""
-    to_goal = state.goals - state.positions
-    dist = jnp.linalg.norm(to_goal, axis=-1)
-    err = jnp.arctan2(to_goal[:, 1], to_goal[:, 0]) - state.headings
-    err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
-    accel = jnp.where(dist > 0.3, 1.0, -1.0) * world.max_accel
-    noise = jax.random.normal(key, (world.n_agents, 2)) * jnp.asarray([0.5, 0.3])
-    return jnp.stack([accel, 2.0 * err], axis=-1) + noise
+def wander(world: CarWorld, state: CarState, key: jax.Array) -> jax.Array:
+    """A roaming policy: acceleration uniform in [-0.5, 1] (speeding up on average), steering
+    N(0, 0.3); it ignores everything around it, so the shield has to act at encounters."""
+    k_accel, k_steer = jax.random.split(key)
+    n = world.n_agents
+    accel = jax.random.uniform(k_accel, (n,), minval=-0.5, maxval=1.0) * world.max_accel
+    return jnp.stack([accel, 0.3 * jax.random.normal(k_steer, (n,))], axis=-1)
 
 
 def mid_episode_states(
@@ -63,7 +61,7 @@ def mid_episode_states(
 
     def run(key: jax.Array) -> tuple[CarState, jax.Array]:
         def body(state: CarState, k: jax.Array) -> tuple[CarState, tuple[CarState, jax.Array]]:
-            proposed = seek(world, state, k)
+            proposed = wander(world, state, k)
             actions, _ = shield(state, proposed)
             return world.step(state, actions), (state, proposed)
 
@@ -176,8 +174,8 @@ def main() -> None:
         return
 
     print(f"# benchmarks/shield.py on {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs, jax {jax.__version__}, default horizon "
-          f"{world4.recovery_horizon}, swept safety", file=sys.stderr)  # fmt: skip
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, jax {jax.__version__}, "
+          f"default horizon {world4.recovery_horizon}, swept safety", file=sys.stderr)  # fmt: skip
     print(f"N=4 M=4 states: {describe(world4, states4, proposed4)}", file=sys.stderr)
     checked = check_parity(world4, states4, proposed4)
     print(f"parity with the literal transcription: {checked} decisions agree", file=sys.stderr)
@@ -207,7 +205,7 @@ def main() -> None:
     sizes = [(16, 8, 1.6)] + ([] if args.quick else [(64, 16, 3.2)])
     for n, m, half in sizes:
         world = CarWorld(n_agents=n, n_obstacles=m, arena_half_width=half)
-        states, proposed = mid_episode_states(world, episodes=4, steps=120, every=10)
+        states, proposed = mid_episode_states(world, episodes=2, steps=300, every=14)
         print(f"N={n} M={m} states: {describe(world, states, proposed)}", file=sys.stderr)
         calls = max(200, args.calls // (4 if n <= 16 else 25))
         med, p99 = latency_us(jax.jit(Shield(world, "mamps")), states, proposed, calls)
@@ -218,7 +216,7 @@ def main() -> None:
 
     for n in (4,) + (() if args.quick else (8,)):
         world = CarWorld(n_agents=n, n_obstacles=4, arena_half_width=1.0 if n <= 4 else 1.2)
-        states, proposed = mid_episode_states(world, episodes=4, steps=120, every=10)
+        states, proposed = mid_episode_states(world, episodes=2, steps=300, every=14)
         calls = max(200, args.calls // (5 if n <= 4 else 25))
         med, p99 = latency_us(jax.jit(Shield(world, "exact")), states, proposed, calls)
         table.add(f"exact N={n} M=4, batch 1 (us)", f"{med:.0f} / {p99:.0f}", "",
