@@ -498,3 +498,64 @@ def test_shield_depends_on_the_protocol_only() -> None:
     }
     assert "mamps.cars" not in imported and "mamps" not in imported
     assert "mamps.system" in imported
+
+
+class Line:
+    """A non-car system: N unit-mass carts on a line, state (N, 2) [position, velocity].
+
+    Safe: at least 1 from every other cart; stable: at rest and safe; backup: brake (|a| <= 1
+    towards zero velocity, exactly to zero when slow). Its state is a bare array, not a CarState.
+    """
+
+    n_agents = 3
+    action_dim = 1
+    recovery_horizon = 41  # |v| <= 2, dv = 0.05 per step
+
+    def step(self, state: jax.Array, actions: jax.Array) -> jax.Array:
+        a = jnp.clip(jnp.nan_to_num(actions[:, 0], nan=0.0), -1.0, 1.0)
+        v = jnp.clip(state[:, 1] + 0.05 * a, -2.0, 2.0)
+        return jnp.stack([state[:, 0] + 0.05 * state[:, 1], v], axis=-1)
+
+    def safe(self, state: jax.Array) -> jax.Array:
+        d = jnp.abs(state[:, None, 0] - state[None, :, 0]) + jnp.eye(self.n_agents) * 9
+        return jnp.all(d >= 1.0, axis=1)
+
+    def safe_step(self, state: jax.Array, next_state: jax.Array) -> jax.Array:
+        return self.safe(next_state)
+
+    def stable(self, state: jax.Array) -> jax.Array:
+        return (state[:, 1] == 0) & self.safe(state)
+
+    def backup(self, state: jax.Array) -> jax.Array:
+        return jnp.clip(-state[:, 1:] / 0.05, -1.0, 1.0)
+
+
+def test_any_system_of_the_protocol_is_shielded() -> None:
+    system = Line()
+    sh = Shield(system, "mamps")
+
+    @jax.jit
+    def episode(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        def shielded(state, k):
+            actions, info = sh(state, policy(k))
+            nxt = system.step(state, actions)
+            return nxt, (system.safe(nxt), info.certified)
+
+        def unshielded(state, k):
+            nxt = system.step(state, policy(k))
+            return nxt, system.safe(nxt)
+
+        start = jnp.asarray([[-1.5, 0.0], [0.0, 0.0], [1.5, 0.0]])
+        keys = jax.random.split(key, 400)
+        _, (safe, certified) = jax.lax.scan(shielded, start, keys)
+        _, free = jax.lax.scan(unshielded, start, keys)
+        return safe, certified, free
+
+    def policy(k: jax.Array) -> jax.Array:  # the outer carts close in, the middle one dithers
+        middle = jax.random.uniform(k, (1,), minval=-3.0, maxval=3.0)
+        return jnp.stack([jnp.ones(1), middle, -jnp.ones(1)])
+
+    safe, certified, free = episode(jax.random.key(0))
+    assert safe.all() and certified.all()
+    assert not free.all()  # the same actions unshielded collide
+    assert isinstance(system, shield.MultiAgentSystem)
