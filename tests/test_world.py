@@ -374,10 +374,8 @@ def test_closest_approach_formula_matches_dense_subsampling() -> None:
     rel1 = rel0 + rng.normal(size=(1000, 2)) * rng.choice([0.0, 0.01, 0.3, 3.0], size=(1000, 1))
     rel1[:100] = rel0[:100]  # no relative motion
     rel1[100:200] = -rel0[100:200]  # straight through each other
-    got = np.asarray(
-        _segment_min_dist_sq(jnp.asarray(rel0, jnp.float32), jnp.asarray(rel1, jnp.float32)),
-        np.float64,
-    )
+    r0, r1 = jnp.asarray(rel0, jnp.float32), jnp.asarray(rel1, jnp.float32)
+    got = np.asarray(_segment_min_dist_sq(r0[:, 0], r0[:, 1], r1[:, 0], r1[:, 1]), np.float64)
     s = np.linspace(0.0, 1.0, 4001)
     pts = rel0[:, None] + s[None, :, None] * (rel1 - rel0)[:, None]
     dense = np.min(np.sum(pts**2, axis=-1), axis=1)

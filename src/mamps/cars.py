@@ -319,10 +319,12 @@ class CarWorld:
     def _contacts(self, state: CarState) -> tuple[Array, Array]:
         """Sampled contacts: (N, N) agent-agent (zero diagonal) and (N, M) agent-obstacle."""
         p = state.positions
-        d_aa = jnp.sum((p[:, None] - p[None]) ** 2, axis=-1)
-        d_ao = jnp.sum((p[:, None] - state.obstacles[None]) ** 2, axis=-1)
-        aa = (d_aa < F32(self.agent_clearance) ** 2) & ~jnp.eye(self.n_agents, dtype=bool)
-        ao = d_ao < F32(self.obstacle_clearance) ** 2
+        dx, dy = _pairwise(p, p)
+        ox, oy = _pairwise(p, state.obstacles)
+        aa = (dx * dx + dy * dy < F32(self.agent_clearance) ** 2) & ~jnp.eye(
+            self.n_agents, dtype=bool
+        )
+        ao = ox * ox + oy * oy < F32(self.obstacle_clearance) ** 2
         return aa, ao
 
     def safe(self, state: CarState) -> Array:
@@ -341,15 +343,13 @@ class CarWorld:
         """
         if self.safety == "sampled":
             return self.safe(next_state)
-        p0, p1 = state.positions, next_state.positions
-        rel0 = p0[:, None] - p0[None]  # (N, N, 2)
-        rel1 = p1[:, None] - p1[None]
-        aa = (_segment_min_dist_sq(rel0, rel1) < F32(self.agent_clearance) ** 2) & ~jnp.eye(
-            self.n_agents, dtype=bool
-        )
-        z = state.obstacles[None]
+        p0, p1, z = state.positions, next_state.positions, state.obstacles
+        aa = (
+            _segment_min_dist_sq(*_pairwise(p0, p0), *_pairwise(p1, p1))
+            < F32(self.agent_clearance) ** 2
+        ) & ~jnp.eye(self.n_agents, dtype=bool)
         ao = (
-            _segment_min_dist_sq(p0[:, None] - z, p1[:, None] - z)
+            _segment_min_dist_sq(*_pairwise(p0, z), *_pairwise(p1, z))
             < F32(self.obstacle_clearance) ** 2
         )
         return ~(jnp.any(aa, axis=1) | jnp.any(ao, axis=1))
@@ -414,16 +414,29 @@ class CarWorld:
         )
 
 
-def _segment_min_dist_sq(rel0: Array, rel1: Array) -> Array:
-    """Smallest |rel0 + s (rel1 - rel0)|^2 over s in [0, 1] (closed form), on the last axis."""
-    d = rel1 - rel0
-    dd = jnp.sum(d * d, axis=-1)
-    s = jnp.clip(-jnp.sum(rel0 * d, axis=-1) / jnp.where(dd > 0, dd, 1), 0, 1)
-    closest = rel0 + s[..., None] * d
+def _pairwise(a: Array, b: Array) -> tuple[Array, Array]:
+    """The x and y components of a_i - b_j, each (len(a), len(b)).
+
+    Kept as separate component arrays (no trailing axis of size 2), so that XLA fuses the
+    distance tests into a few elementwise kernels.
+    """
+    return a[:, 0, None] - b[None, :, 0], a[:, 1, None] - b[None, :, 1]
+
+
+def _segment_min_dist_sq(x0: Array, y0: Array, x1: Array, y1: Array) -> Array:
+    """Smallest squared norm of (x0, y0) + s ((x1, y1) - (x0, y0)) over s in [0, 1].
+
+    The closed-form closest approach of a relative motion that is linear in time over one
+    Euler step.
+    """
+    dx, dy = x1 - x0, y1 - y0
+    dd = dx * dx + dy * dy
+    s = jnp.clip(-(x0 * dx + y0 * dy) / jnp.where(dd > 0, dd, 1), 0, 1)
+    cx, cy = x0 + s * dx, y0 + s * dy
     # The endpoints are taken as computed by `safe`, so that swept-safe implies sampled-safe
     # bit for bit.
-    ends = jnp.minimum(jnp.sum(rel0 * rel0, axis=-1), jnp.sum(rel1 * rel1, axis=-1))
-    return jnp.minimum(jnp.sum(closest * closest, axis=-1), ends)
+    ends = jnp.minimum(x0 * x0 + y0 * y0, x1 * x1 + y1 * y1)
+    return jnp.minimum(cx * cx + cy * cy, ends)
 
 
 def _check(ok: bool, name: str, value: object, want: str) -> None:
