@@ -20,7 +20,6 @@ Departures from the paper where it is silent (see docs/shield.md):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
 
 import equinox as eqx
 import jax
@@ -30,7 +29,6 @@ from jax import Array
 
 from mamps.system import MultiAgentSystem, State
 
-Method = Literal["none", "naive", "mamps", "exact"]
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
 """Shield methods by name (see `Shield`)."""
 EXACT_MAX_AGENTS = 12
