@@ -146,17 +146,15 @@ def run_reference(states: dict[str, np.ndarray], safety: str, algorithm: Callabl
 INTERVENED: dict[tuple[int, str], float] = {}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("safety", MODES)
-@pytest.mark.parametrize("n", [2, 3, 4, 6])
-def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) -> None:
-    states = random_states(seed=n, n=n, m=OBSTACLES, count=PARITY_STATES)
+def assert_parity(states: dict[str, np.ndarray], safety: str) -> tuple[dict, int]:
+    """MAMPS, naive and none agree with the transcription on every state; (got, diverged)."""
+    count, n = states["agents"].shape[:2]
     got = run_jax(states, safety, ("none", "naive", "mamps"))
     want_mamps = run_reference(states, safety, ref.mamps)
     want_naive = run_reference(states, safety, ref.naive)
     backup = np.broadcast_to(np.float32([-1.0, 0.0]), (n, 2))
     diverged = 0
-    for k in range(PARITY_STATES):
+    for k in range(count):
         g = {name: {key: val[k] for key, val in got[name].items()} for name in got}
         if want_mamps[k] == ref.DIVERGES:
             diverged += 1
@@ -175,6 +173,15 @@ def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) ->
         np.testing.assert_array_equal(g["naive"]["actions"], actions, err_msg=f"state {k}")
         assert g["naive"]["certified"] == certified, k
         np.testing.assert_array_equal(g["none"]["actions"], states["proposed"][k])
+    return got, diverged
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize("n", [2, 3, 4, 6])
+def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) -> None:
+    states = random_states(seed=n, n=n, m=OBSTACLES, count=PARITY_STATES)
+    got, diverged = assert_parity(states, safety)
     # the decisions are not trivial: MAMPS intervenes often, partially, and sometimes fails
     intervened = ~got["mamps"]["use_learned"].all(axis=1)
     partial = got["mamps"]["use_learned"].any(axis=1) & intervened
@@ -190,6 +197,46 @@ def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) ->
     kept = {name: got[name]["use_learned"].sum(axis=1) for name in ("naive", "mamps")}
     both = got["naive"]["certified"] & got["mamps"]["certified"]
     assert (kept["mamps"][both] >= kept["naive"][both]).all()
+
+
+def grazing_states(seed: int, count: int) -> dict[str, np.ndarray]:
+    """Two fast cars passing each other about one contact distance apart, a third far off.
+
+    Their closest approach often falls between two samples, where only swept safety sees it.
+    """
+    rng = np.random.default_rng(seed)
+    gap = rng.uniform(0.05, 0.6, count)  # along the lanes
+    offset = rng.uniform(0.205, 0.225, count)  # across the lanes; the contact distance is 0.22
+    turn = rng.uniform(-np.pi, np.pi, count)
+    centre = rng.uniform(-0.2, 0.2, (count, 2))
+    local = np.stack([np.stack([-gap / 2, 0 * gap], -1), np.stack([gap / 2, offset], -1)], 1)
+    rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1),
+                    np.stack([np.sin(turn), np.cos(turn)], -1)], 1)  # fmt: skip
+    pos = np.einsum("bij,bkj->bki", rot, local) + centre[:, None]
+    heading = np.stack([turn, turn + np.pi], -1)
+    speed = rng.uniform(2.5, 3.0, (count, 2))
+    pair = np.concatenate([pos, speed[..., None], heading[..., None]], -1)
+    third = np.broadcast_to(np.array([0.85, 0.85, 0.0, 0.0]), (count, 1, 4))
+    obstacles = np.broadcast_to(np.array([[-0.9, -0.9], [0.9, -0.9], [-0.9, 0.9]]), (count, 3, 2))
+    proposed = np.stack([rng.uniform(-2, 2, (count, 3)), rng.uniform(-0.3, 0.3, (count, 3))], -1)
+    f32 = np.float32
+    return {
+        "agents": np.concatenate([pair, third], 1).astype(f32),
+        "goals": np.zeros((count, 3, 2), f32),
+        "obstacles": obstacles.astype(f32),
+        "proposed": proposed.astype(f32),
+    }
+
+
+def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcription() -> None:
+    states = grazing_states(seed=3, count=300)
+    swept, _ = assert_parity(states, "swept")
+    sampled, _ = assert_parity(states, "sampled")
+    differ = (swept["mamps"]["use_learned"] != sampled["mamps"]["use_learned"]).any(axis=1)
+    assert differ.mean() > 0.05  # 9% with this seed
+    # for the same configuration, swept-recoverable implies sampled-recoverable
+    eta_swept, eta_sampled = swept["none"]["recoverable"], sampled["none"]["recoverable"]
+    assert (eta_swept <= eta_sampled).all() and (eta_swept < eta_sampled).any()
 
 
 @pytest.mark.parametrize(("n", "safety"), [(2, "sampled"), (3, "swept"), (4, "swept")])
