@@ -125,7 +125,7 @@ class _Log:
         self.writer.writeheader()
         self.writer.writerows(rows)
         self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
-        self.cpu_offset = float(rows[-1]["cpu_s"] or 0) if rows else 0.0
+        self.cpu_offset = float(rows[-1].get("cpu_s") or 0) if rows else 0.0
         self.tb: Any = None
         try:
             from tensorboardX import SummaryWriter  # type: ignore[import-not-found]
