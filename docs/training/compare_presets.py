@@ -1,4 +1,4 @@
-"""Figure: the `default` and `paper` presets on 3A3O, against env steps and wall-clock time.
+"""Figure: the `default` and `paper` presets on 3A3O, against env steps and CPU time.
 
 Run from the repository root after both runs exist:
 `.venv/bin/python docs/training/compare_presets.py runs/3a3o runs/3a3o_paper`.
@@ -15,10 +15,10 @@ HERE = Path(__file__).parent
 
 
 def main(default_run: Path, paper_run: Path) -> None:
+    """Write presets_steps.png and presets_cpu.png next to this script."""
     runs = [("default", default_run / "metrics.csv"), ("paper", paper_run / "metrics.csv")]
-    for x, name in (("env_steps", "presets_steps.png"), ("wall_s", "presets_wall.png")):
-        plot_curves(runs, HERE / name, title="3 agents, 3 obstacles: default vs paper preset",
-                    x=x)
+    for x, name in (("env_steps", "presets_steps.png"), ("cpu_s", "presets_cpu.png")):
+        plot_curves(runs, HERE / name, title="3 agents, 3 obstacles: default vs paper preset", x=x)
         print(HERE / name)
 
 

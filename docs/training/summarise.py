@@ -22,6 +22,7 @@ EVAL_SEED = 2026
 
 
 def main() -> None:
+    """Evaluate every shipped policy and write results.json."""
     results = {}
     for n, m in ((3, 3), (3, 4), (4, 3), (4, 4)):
         name = setting_name(n, m)

@@ -26,7 +26,7 @@ def plot_curves(
         runs: (label, metrics CSV path) pairs.
         out: PNG path to write.
         title: Figure title.
-        x: Column for the horizontal axis ("env_steps" or "wall_s").
+        x: Column for the horizontal axis ("env_steps", "updates", "wall_s" or "cpu_s").
     """
     import matplotlib
 
@@ -55,7 +55,12 @@ def plot_curves(
                     marker=".",
                     label=f"{label} {name}" if label else name,
                 )
-    xlabel = "environment steps" if x == "env_steps" else "wall-clock seconds"
+    xlabel = {
+        "env_steps": "environment steps",
+        "wall_s": "wall-clock seconds",
+        "cpu_s": "CPU seconds (all cores)",
+        "updates": "gradient updates",
+    }.get(x, x)
     ax_ret.set(
         xlabel=xlabel, ylabel="mean episode return per agent (training)", title="training return"
     )
