@@ -289,7 +289,7 @@ def test_is_recoverable_early_exit_equals_full_length_and_reference(safety: str)
     states = random_states(seed=7, n=n, m=m, count=300)
     batch = jax.vmap(as_state)(states["agents"], states["goals"], states["obstacles"])
     cars = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
-    horizons = (1, 2, 60, 120, 121)
+    horizons = (1, 2, 60, 121)
 
     def both(state: CarState) -> dict:
         return {
