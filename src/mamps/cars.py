@@ -35,18 +35,18 @@ class CarState(eqx.Module):
 
     @property
     def positions(self) -> Array:
-        """(N, 2) agent positions."""
-        return self.agents[:, :2]
+        """(..., N, 2) agent positions (works on batched states too)."""
+        return self.agents[..., :2]
 
     @property
     def speeds(self) -> Array:
-        """(N,) agent speeds."""
-        return self.agents[:, 2]
+        """(..., N) agent speeds."""
+        return self.agents[..., 2]
 
     @property
     def headings(self) -> Array:
-        """(N,) agent headings in radians."""
-        return self.agents[:, 3]
+        """(..., N) agent headings in radians."""
+        return self.agents[..., 3]
 
 
 @dataclasses.dataclass(frozen=True)

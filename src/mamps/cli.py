@@ -23,4 +23,9 @@ def _commands() -> dict[str, Callable[..., Any]]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the `mamps` console script."""
+    import jax
+
+    # The command owns its process, so it can turn off JAX's CPU async dispatch, which costs
+    # tens of microseconds on every call of a program with a loop (batch-1 shield latency).
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     tyro.extras.subcommand_cli_from_dict(_commands(), prog="mamps", args=argv)
