@@ -91,6 +91,9 @@ class CarWorld:
     """lambda': weight of r_safe, minus the number of contacts an agent is part of."""
     bonus_radius: float = 0.15
     """epsilon in r_bonus (equal to the reach test's robot + goal radius by default)."""
+    observation_frame: Literal["body", "world"] = "body"
+    """Frame of the relative vectors in `observe`: "body" (the car's own: ahead, left) or
+    "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -135,6 +138,12 @@ class CarWorld:
             "an integer >= 1",
         )
         _check(self.safety in ("swept", "sampled"), "safety", self.safety, '"swept" or "sampled"')
+        _check(
+            self.observation_frame in ("body", "world"),
+            "observation_frame",
+            self.observation_frame,
+            '"body" or "world"',
+        )
         side = 2 * (self.arena_half_width - max(self.robot_radius, self.obstacle_radius))
         covered = (self.n_agents + self.n_obstacles) * math.pi * self._max_clearance**2
         if side <= 0 or covered > PLACEMENT_DENSITY * side**2:
@@ -370,26 +379,38 @@ class CarWorld:
     # ----------------------------------------------------------------------------- learning
 
     def observe(self, state: CarState) -> Array:
-        """(N, obs_dim) per-agent features, world-frame and relative to the agent (MPE style).
+        """(N, obs_dim) egocentric per-agent features (MPE's, relative to the agent).
 
-        Agent i sees [v_i, cos th_i, sin th_i, x_i, y_i, g_i - p_i, then for every other agent
-        j in index order p_j - p_i and vel_j - vel_i, then z_k - p_i for every obstacle].
+        Agent i sees [v_i, cos th_i, sin th_i, x_i, y_i] and then, in the frame named by
+        `observation_frame` ("body": x ahead, y to the left; "world": MPE's axes):
+        g_i - p_i; for every other agent j in index order p_j - p_i and vel_j - vel_i;
+        z_k - p_i for every obstacle.
         """
         p, v, th = state.positions, state.speeds, state.headings
-        vel = v[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+        cos, sin = jnp.cos(th), jnp.sin(th)
+        vel = v[:, None] * jnp.stack([cos, sin], axis=-1)
         n = self.n_agents
         others = np.array([[j for j in range(n) if j != i] for i in range(n)], np.int32)
         others = others.reshape(n, n - 1)
-        rel_p = p[others] - p[:, None]  # (N, N-1, 2)
-        rel_v = vel[others] - vel[:, None]
-        rel_z = state.obstacles[None] - p[:, None]  # (N, M, 2)
+
+        def body_frame(vec: Array) -> Array:  # (N, K, 2) world-frame vectors of agent i
+            if self.observation_frame == "world":
+                return vec
+            fwd = cos[:, None] * vec[..., 0] + sin[:, None] * vec[..., 1]
+            left = -sin[:, None] * vec[..., 0] + cos[:, None] * vec[..., 1]
+            return jnp.stack([fwd, left], axis=-1)
+
+        goal = body_frame((state.goals - p)[:, None])  # (N, 1, 2)
+        rel_p = body_frame(p[others] - p[:, None])  # (N, N-1, 2)
+        rel_v = body_frame(vel[others] - vel[:, None])
+        rel_z = body_frame(state.obstacles[None] - p[:, None])  # (N, M, 2)
         return jnp.concatenate(
             [
                 v[:, None],
-                jnp.cos(th)[:, None],
-                jnp.sin(th)[:, None],
+                cos[:, None],
+                sin[:, None],
                 p,
-                state.goals - p,
+                goal.reshape(n, 2),
                 jnp.concatenate([rel_p, rel_v], axis=-1).reshape(n, -1),
                 rel_z.reshape(n, -1),
             ],

@@ -121,8 +121,8 @@ def preset(name: str, n_agents: int, **overrides: Any) -> TrainConfig:
     `paper` holds the Appendix's values (learning rate 1e-3, gamma 0.95, minibatch 1024,
     8 hidden layers of 128 units for three agents, 10 for four); where the paper is silent
     (tau, noise, buffer, parallel worlds) it shares `default`'s choices. `default` trains
-    faster on two CPU cores: small networks, gamma 0.99 (a 2.5 s horizon at dt 0.025 rather
-    than 0.5 s), minibatch 256.
+    faster on two CPU cores: one network shared by the agents, small networks, gamma 0.99 (a
+    2.5 s horizon at dt 0.025 rather than 0.5 s), minibatch 256.
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}.")
@@ -139,6 +139,9 @@ def preset(name: str, n_agents: int, **overrides: Any) -> TrainConfig:
             batch_size=1024,
         )
     else:
-        values = dict(preset="default")
+        # One actor and one critic shared by the interchangeable agents: measured on 3A3O
+        # (body-frame observations), held-out Pr(goal) 0.84-0.89 after 60-90k env steps with
+        # sharing against 0.14-0.30 without.
+        values = dict(preset="default", share_networks=True)
     values.update(overrides)
     return TrainConfig(**values)
