@@ -472,3 +472,25 @@ def test_stable_reached_truncated_and_observe() -> None:
     np.testing.assert_allclose(obs[0], [0, 1, 0, 0, 0, 0.1, 0, 0.5, 0, 1, 0, 0, 0.6], atol=1e-7)
     one = CarWorld(n_agents=1, n_obstacles=0)
     assert one.observe(one.reset(jax.random.key(0))).shape == (1, 7)
+
+
+def test_observation_frames() -> None:
+    """Body frame: x ahead, y to the left; world frame: MPE's raw differences."""
+    agents = np.array([[0.0, 0.0, 1.0, np.pi / 2], [0.5, 0.0, 0.0, 0.0]])
+    goals = np.array([[0.0, 0.3], [0.5, 0.4]])
+    obstacles = np.array([[-0.6, 0.0]])
+    body = CarWorld(n_agents=2, n_obstacles=1)
+    world = CarWorld(n_agents=2, n_obstacles=1, observation_frame="world")
+    ob = np.asarray(body.observe(body.make_state(agents, goals, obstacles)))
+    ow = np.asarray(world.observe(world.make_state(agents, goals, obstacles)))
+    np.testing.assert_allclose(ob[:, :5], ow[:, :5])
+    # Agent 0 heads +y: its goal (0, 0.3) is straight ahead, the obstacle (-0.6, 0) is on its
+    # left, agent 1 (0.5, 0) on its right, and agent 1's velocity relative to it points back.
+    np.testing.assert_allclose(ob[0, 5:7], [0.3, 0.0], atol=1e-6)
+    np.testing.assert_allclose(ob[0, 7:9], [0.0, -0.5], atol=1e-6)
+    np.testing.assert_allclose(ob[0, 9:11], [-1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(ob[0, 11:13], [0.0, 0.6], atol=1e-6)
+    np.testing.assert_allclose(ow[0, 5:7], [0.0, 0.3], atol=1e-6)
+    np.testing.assert_allclose(ow[0, 11:13], [-0.6, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="observation_frame"):
+        CarWorld(observation_frame="polar")  # type: ignore[arg-type]
