@@ -49,6 +49,23 @@ def main() -> None:
         results[name] = row
         print(name, json.dumps(row))
     (HERE / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(markdown_table(results))
+
+
+def markdown_table(results: dict[str, dict[str, float]]) -> str:
+    """The README's table of quality and cost per setting."""
+    lines = [
+        "| setting | Pr(goal) | Pr(safe) | env steps | updates | wall | CPU | env-steps/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        lines.append(
+            f"| {name.upper()} | {r['pr_goal']:.3f} | {r['pr_safe']:.3f} | "
+            f"{r.get('env_steps', 0):,} | {r.get('updates', 0):,} | "
+            f"{r.get('wall_s', 0) / 60:.1f} min | {r.get('cpu_s', 0) / 60:.1f} min | "
+            f"{r.get('steps_per_s', 0):.0f} |"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
