@@ -15,6 +15,7 @@ from mamps.experiments import (
     evaluate_command,
     evaluate_setting,
     parse_methods,
+    reproduce_command,
 )
 
 
@@ -189,3 +190,29 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
     assert all(r["latency_us_median"] > 0 for r in rows)
     with pytest.raises(SystemExit, match="overwrite"):
         evaluate_command(agents=2, obstacles=1, policy="goal", methods="none", episodes=2, json=out)
+
+
+@pytest.mark.slow
+def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
+    out = tmp_path / "results"
+    reproduce_command(episodes=2, out=out, methods="none,mamps")
+    names = {p.name for p in out.iterdir()}
+    expected = {
+        "results.json",
+        "results.md",
+        "episodes.csv",
+        "fig4_safety_goal.png",
+        "fig3_training_curves.png",
+        "fig2_naive_vs_mamps.png",
+        "episode_4a4o_none.gif",
+        "episode_4a4o_mamps.gif",
+    }
+    assert expected <= names
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert {(r["agents"], r["obstacles"], r["method"]) for r in rows} == {
+        (a, o, m) for a, o in ((3, 3), (3, 4), (4, 3), (4, 4)) for m in ("none", "mamps")
+    }
+    assert all(r["policy"] == "maddpg" for r in rows)
+    assert all(r["pr_safe"] == 1.0 for r in rows if r["method"] == "mamps")
+    with pytest.raises(SystemExit, match="overwrite"):
+        reproduce_command(episodes=2, out=out)

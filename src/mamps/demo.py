@@ -1,42 +1,30 @@
-"""`mamps demo`: the main job of `make demo`."""
+"""`mamps demo`: the main job of `make demo`, a small run of the paper's experiment."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import jax
-import numpy as np
-
-from mamps.cars import CarWorld
+DEMO_EPISODES = 16
+"""Paired episodes per setting in the demo (the full experiment uses 500)."""
 
 
-def demo(out: Path = Path("demo-out"), agents: int = 3, obstacles: int = 3, steps: int = 120,
-         seed: int = 0) -> Path:
-    """Render a short random-policy episode of the car world to a GIF and print where it is.
+def demo(out: Path = Path("demo-out"), episodes: int = DEMO_EPISODES, seed: int = 0) -> Path:
+    """Run `mamps reproduce` on a few episodes into the demo's own folder and say where.
+
+    The folder belongs to the demo and is replaced on every run; `mamps reproduce` itself
+    never overwrites a folder without `--force`.
 
     Args:
-        out: Folder to write into (created if missing).
-        agents: Number of agents.
-        obstacles: Number of obstacles.
-        steps: Episode length in steps.
-        seed: Random seed for the start state and the actions.
+        out: The demo's output folder.
+        episodes: Paired episodes per setting.
+        seed: Seed of the start states.
     """
-    from mamps.render import episode_gif
+    from mamps.experiments import reproduce_command
 
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
-    key_reset, key_act = jax.random.split(jax.random.key(seed))
-    state = world.reset(key_reset)
-    actions = jax.random.uniform(key_act, (steps, agents, 2), minval=-1.0, maxval=1.0)
-    actions = actions * np.array([world.max_accel, world.max_steer], np.float32)
-
-    def body(s, a):
-        s = world.step(s, a)
-        return s, s
-
-    _, states = jax.lax.scan(body, state, actions)
-    states = jax.tree.map(lambda a0, rest: np.concatenate([np.asarray(a0)[None], rest]),
-                          state, jax.device_get(states))
-    out.mkdir(parents=True, exist_ok=True)
-    path = episode_gif(world, states, out / "random_episode.gif")
-    print(f"wrote {path}")
-    return path
+    marker = out / ".mamps-demo"
+    if out.exists() and any(out.iterdir()) and not marker.exists():
+        raise SystemExit(f"{out} exists and was not written by the demo; pass another --out.")
+    result = reproduce_command(episodes=episodes, out=out, seed=seed, force=True)
+    marker.touch()
+    print(f"demo finished: table in {out / 'results.md'}, figures and GIFs in {out}/")
+    return result

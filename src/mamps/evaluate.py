@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from mamps.baselines import SCRIPTED, Policy, observation_policy
 from mamps.cars import CarState, CarWorld
@@ -115,9 +117,24 @@ def episode_keys(seed: int, episodes: int) -> Array:
 def run_episodes(
     world: CarWorld, policy: Policy, shield: Any, keys: Array, steps: int | None = None
 ) -> Episode:
-    """Run a batch of episodes as one jit-compiled program; results as NumPy arrays."""
-    run = episode_fn(world, policy, shield, steps or world.episode_steps)
-    return jax.device_get(jax.jit(jax.vmap(run))(keys))
+    """Run a batch of episodes as one jit-compiled program; results as NumPy arrays.
+
+    With several CPU devices (`jax.config.update("jax_num_cpu_devices", n)`, which the
+    `mamps` command sets to the core count) the episodes are split across them with
+    `shard_map`, each shard running its own loops.
+    """
+    run = jax.vmap(episode_fn(world, policy, shield, steps or world.episode_steps))
+    devices = jax.local_devices()
+    count = keys.shape[0]
+    if len(devices) > 1 and count >= len(devices):
+        mesh = Mesh(np.asarray(devices), ("episodes",))
+        run = jax.shard_map(
+            run, mesh=mesh, in_specs=P("episodes"), out_specs=P("episodes"), check_vma=False
+        )
+        padded = -(-count // len(devices)) * len(devices)
+        keys = jnp.concatenate([keys, keys[: padded - count]])
+    episodes = jax.device_get(jax.jit(run)(keys))
+    return jax.tree.map(lambda a: a[:count], episodes)
 
 
 def episode_rows(episodes: Episode) -> list[dict[str, Any]]:
