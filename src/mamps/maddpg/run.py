@@ -124,6 +124,7 @@ class _Log:
         self.writer = csv.DictWriter(self.file, fieldnames=COLUMNS)
         self.writer.writeheader()
         self.writer.writerows(rows)
+        self.file.flush()
         self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
         self.cpu_offset = float(rows[-1].get("cpu_s") or 0) if rows else 0.0
         self.tb: Any = None
