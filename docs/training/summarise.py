@@ -44,6 +44,7 @@ def main() -> None:
                 env_steps=int(last["env_steps"]),
                 updates=int(last["updates"]),
                 wall_s=float(last["wall_s"]),
+                cpu_s=float(last["cpu_s"] or 0),
                 steps_per_s=int(last["env_steps"]) / float(last["wall_s"]),
             )
         results[name] = row
