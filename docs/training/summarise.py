@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mamps.cars import CarWorld
 from mamps.maddpg.evaluation import eval_keys, evaluate_policy
-from mamps.maddpg.policy import load_policy, setting_name
+from mamps.maddpg.policy import load_policy, setting_name, shipped_policy_path
 
 HERE = Path(__file__).parent
 EPISODES = 500
@@ -36,7 +36,7 @@ def main() -> None:
             "episodes": EPISODES,
             "eval_seconds": time.perf_counter() - t0,
         }
-        metrics = HERE / name / "metrics.csv"
+        metrics = shipped_policy_path(n, m).parent / "metrics.csv"
         if metrics.is_file():
             with open(metrics, newline="") as f:
                 last = list(csv.DictReader(f))[-1]
