@@ -370,7 +370,14 @@ def test_cli_train_resume_and_refusal(tmp_path):
         "4",
     ]
     main([*args, "--steps", "1024"])
-    for name in ("config.json", "metrics.csv", "checkpoint.eqx", "policy.eqx", "curve.png"):
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "checkpoint.eqx",
+        "policy.eqx",
+        "best_policy.eqx",
+        "curve.png",
+    ):
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
     assert config["world"]["n_agents"] == 1 and config["train"]["total_steps"] == 1024
@@ -381,6 +388,15 @@ def test_cli_train_resume_and_refusal(tmp_path):
     assert header.env_steps == 2048
     steps = _csv_steps(out / "metrics.csv")
     assert steps == sorted(steps) and steps[-1] == 2048 and 1024 in steps
+    # best_policy.eqx holds the earliest evaluation with the highest Pr(goal), across resumes
+    with open(out / "metrics.csv", newline="") as f:
+        evals = [
+            (float(r["eval_pr_goal"]), -int(r["env_steps"]))
+            for r in csv.DictReader(f)
+            if r["eval_pr_goal"]
+        ]
+    assert len(evals) >= 2
+    assert ckpt.read_header(out / "best_policy.eqx")[0].env_steps == -max(evals)[1]
     main([*args, "--steps", "512", "--force"])
     assert ckpt.read_header(out / "checkpoint.eqx")[0].env_steps == 512
     with pytest.raises(ValueError, match="--steps"):

@@ -1,8 +1,13 @@
 """A training run on disk: output folder, progress bar, metrics CSV, checkpoints, curve.
 
 Folder layout (`out/`): config.json (world + trainer), metrics.csv, checkpoint.eqx (the
-resumable state, rewritten on a schedule), policy.eqx (the final actors), curve.png, and
-tensorboard/ when tensorboardX is installed.
+resumable state, rewritten on a schedule), policy.eqx (the final actors), best_policy.eqx
+(the actors of the evaluation with the highest held-out Pr(goal) so far, earliest on ties),
+curve.png, and tensorboard/ when tensorboardX is installed.
+
+DDPG-style training is not monotone (a policy can get worse with more updates), so the run
+keeps the best evaluated actors too. The trainer's evaluation episodes come from their own PRNG
+stream (see `eval_keys`), separate from any test episodes a user reports on.
 """
 
 from __future__ import annotations
@@ -44,9 +49,10 @@ COLUMNS = (
     "eval_pr_safe",
     "eval_return",
 )
-CHECKPOINT, POLICY, CONFIG, METRICS, CURVE = (
+CHECKPOINT, POLICY, BEST, CONFIG, METRICS, CURVE = (
     "checkpoint.eqx",
     "policy.eqx",
+    "best_policy.eqx",
     "config.json",
     "metrics.csv",
     "curve.png",
@@ -125,6 +131,9 @@ class _Log:
         self.writer.writeheader()
         self.writer.writerows(rows)
         self.file.flush()
+        scores = [float(r["eval_pr_goal"]) for r in rows if r.get("eval_pr_goal")]
+        self.best = max(scores, default=-math.inf)
+        """The best held-out Pr(goal) of the rows kept (the run's best policy so far)."""
         self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
         self.cpu_offset = float(rows[-1].get("cpu_s") or 0) if rows else 0.0
         self.tb: Any = None
@@ -258,6 +267,11 @@ def train(
                         eval_return=result.mean_return,
                     )
                     postfix.update(goal=f"{result.pr_goal:.2f}", safe=f"{result.pr_safe:.2f}")
+                    if float(result.pr_goal) > log.best:
+                        log.best = float(result.pr_goal)
+                        save_policy(
+                            out / BEST, state.nets.actors, _header(world, cfg, state, "policy")
+                        )
                     next_eval = _next(steps, cfg.eval_every)
                 log.row(row)
                 postfix.update(sps=f"{row['steps_per_s']:.0f}", ret=f"{row['train_return']:.1f}")
