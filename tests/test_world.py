@@ -288,8 +288,9 @@ def test_rollout_bit_for_bit_deterministic() -> None:
             max_steer=0.5,
             max_speed=1.0,
         ),
+        CarWorld(n_agents=3, n_obstacles=1, max_steer=1.2),
     ],
-    ids=["default", "other-constants"],
+    ids=["default", "other-constants", "wide-steering"],
 )
 def test_step_matches_literal_transcription(world: CarWorld) -> None:
     count = 256
@@ -313,6 +314,19 @@ def test_step_matches_literal_transcription(world: CarWorld) -> None:
     assert np.all(nxt.t == states.t + 1) and not np.any(nxt.invalid_action)
     np.testing.assert_array_equal(nxt.goals, states.goals)
     np.testing.assert_array_equal(nxt.obstacles, states.obstacles)
+
+
+def test_fast_tan_is_float32_accurate() -> None:
+    # The step's polynomial tan (max_steer <= pi/4) against float64 tan on a dense grid,
+    # edges included: within 2 ulp everywhere (NumPy's float32 tan is within 1.5 ulp).
+    from mamps.cars import _tan_quarter_pi
+
+    x = np.linspace(-math.pi / 4, math.pi / 4, 200_001).astype(np.float32)
+    want = np.tan(x.astype(np.float64))
+    got = np.asarray(jax.jit(_tan_quarter_pi)(jnp.asarray(x)), np.float64)
+    ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
+    assert np.max(np.abs(got - want) / ulp) <= 2.0
+    assert np.all(np.sign(got) == np.sign(x)) and float(_tan_quarter_pi(jnp.float32(0))) == 0.0
 
 
 def test_one_step_by_hand() -> None:

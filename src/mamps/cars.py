@@ -304,7 +304,7 @@ class CarWorld:
                 x + v * jnp.cos(theta) * dt,
                 y + v * jnp.sin(theta) * dt,
                 jnp.clip(v + accel * dt, F32(0), F32(self.max_speed)),
-                theta + (v / F32(self.wheelbase)) * jnp.tan(steer) * dt,
+                theta + (v / F32(self.wheelbase)) * self._tan_steer(steer) * dt,
             ],
             axis=-1,
         )
@@ -315,6 +315,19 @@ class CarWorld:
             t=state.t + 1,
             invalid_action=invalid,
         )
+
+    def _tan_steer(self, steer: Array) -> Array:
+        """tan of a clipped steering angle, to float32 accuracy.
+
+        XLA's CPU `tan` is a slow scalar path (about 7x `sin`, measured with jax 0.10.2), and
+        it was most of the cost of a batched step. With max_steer <= pi/4 (the default) the
+        argument never needs range reduction, so Cephes' single-precision polynomial
+        (`_tan_quarter_pi`) gives the same values to about 1 ulp; wider steering falls back
+        to `jnp.tan`.
+        """
+        if self.max_steer <= math.pi / 4:
+            return _tan_quarter_pi(steer)
+        return jnp.tan(steer)
 
     def _brake(self) -> Array:
         return jnp.asarray([-self.max_accel, 0.0], F32)
@@ -433,6 +446,20 @@ class CarWorld:
             + F32(self.bonus_weight) * (d <= self.bonus_radius)
             - F32(self.collision_weight) * contacts
         )
+
+
+_TANF = (9.38540185543e-3, 3.11992232697e-3, 2.44301354525e-2, 5.34112807005e-2,
+          1.33387994085e-1, 3.33331568548e-1)  # fmt: skip
+"""Cephes `tanf` coefficients for |x| <= pi/4 (S. L. Moshier, Cephes Math Library)."""
+
+
+def _tan_quarter_pi(x: Array) -> Array:
+    """tan(x) for |x| <= pi/4 in float32 (Cephes `tanf` without range reduction)."""
+    z = x * x
+    p = F32(_TANF[0])
+    for c in _TANF[1:]:
+        p = p * z + F32(c)
+    return x + x * z * p
 
 
 def _pairwise(a: Array, b: Array) -> tuple[Array, Array]:
