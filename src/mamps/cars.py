@@ -317,7 +317,7 @@ class CarWorld:
         )
 
     def _tan_steer(self, steer: Array) -> Array:
-        """tan of a clipped steering angle, to float32 accuracy.
+        """The tangent of a clipped steering angle, to float32 accuracy.
 
         XLA's CPU `tan` is a slow scalar path (about 7x `sin`, measured with jax 0.10.2), and
         it was most of the cost of a batched step. With max_steer <= pi/4 (the default) the
@@ -454,7 +454,7 @@ _TANF = (9.38540185543e-3, 3.11992232697e-3, 2.44301354525e-2, 5.34112807005e-2,
 
 
 def _tan_quarter_pi(x: Array) -> Array:
-    """tan(x) for |x| <= pi/4 in float32 (Cephes `tanf` without range reduction)."""
+    """The tangent of x for |x| <= pi/4 in float32 (Cephes `tanf` without range reduction)."""
     z = x * x
     p = F32(_TANF[0])
     for c in _TANF[1:]:
