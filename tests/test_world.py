@@ -433,6 +433,41 @@ def test_swept_sees_agents_tunnel_through_each_other() -> None:
     np.testing.assert_array_equal(swept.safe_step(state, nxt), [False, False, True])
 
 
+@pytest.mark.parametrize("safety", ["swept", "sampled"])
+def test_step_checks_equal_safe_step_and_stable(safety: str) -> None:
+    # The fused rollout check the shield uses, against the two protocol calls, on transitions
+    # that end within a few ulps of the clearance (where a mismatch would show).
+    world = CarWorld(n_agents=3, n_obstacles=1, safety=safety)
+    count = 4096
+    rng = np.random.default_rng(11)
+    states = random_states(world, 12, count)
+    agents = np.array(states.agents)
+    agents[:, :, 2] *= rng.random((count, 3)) < 0.5  # half at rest
+    agents[:, :, 2] = np.where(agents[:, :, 2] < 0.05, 0.0, agents[:, :, 2])
+    direction = rng.uniform(-np.pi, np.pi, count)
+    unit = np.stack([np.cos(direction), np.sin(direction)], -1)
+    gap = world.agent_clearance * (1 + rng.integers(-4, 5, count) * 1e-7)
+    agents[:, 1, :2] = agents[:, 0, :2] + gap[:, None] * unit  # agent 0 rests, 1 nearby
+    obstacles = np.array(states.obstacles)
+    reach = world.obstacle_clearance * (1 + rng.integers(-4, 5, count) * 1e-7)
+    obstacles[:, 0] = agents[:, 2, :2] + reach[:, None] * unit[:, ::-1]
+    states = CarState(
+        agents=jnp.asarray(agents, jnp.float32),
+        goals=states.goals,
+        obstacles=jnp.asarray(obstacles, jnp.float32),
+        t=states.t,
+        invalid_action=states.invalid_action,
+    )
+    actions = world.backup(world.reset(jax.random.key(0)))
+    nxt = jax.jit(jax.vmap(world.step, in_axes=(0, None)))(states, actions)
+    ok, ok_stable = jax.jit(jax.vmap(world.step_checks))(states, nxt)
+    want_ok = jax.jit(jax.vmap(world.safe_step))(states, nxt)
+    want_stable = want_ok & jax.jit(jax.vmap(world.stable))(nxt)
+    np.testing.assert_array_equal(ok, want_ok)
+    np.testing.assert_array_equal(ok_stable, want_stable)
+    assert 0.05 < np.mean(want_ok) < 0.95 and np.any(want_stable) and not np.all(want_stable)
+
+
 def test_swept_safety_on_random_transitions() -> None:
     world = CarWorld(n_agents=5, n_obstacles=4)
     sampled = CarWorld(n_agents=5, n_obstacles=4, safety="sampled")

@@ -380,6 +380,16 @@ class CarWorld:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""
         return (state.speeds == 0) & self.safe(state)
 
+    def step_checks(self, state: CarState, next_state: CarState) -> tuple[Array, Array]:
+        """(safe_step, safe_step & stable(next_state)) for the shield's backup rollouts.
+
+        `safe_step` implies `safe(next_state)` bit for bit (sampled: it is `safe(next_state)`;
+        swept: its minimum includes the end distances computed as `safe` computes them), so
+        the second array only needs the speeds; this halves a rollout step at N = 64.
+        """
+        ok = self.safe_step(state, next_state)
+        return ok, ok & (next_state.speeds == 0)
+
     def reached(self, state: CarState) -> Array:
         """bool[N]: d(p_i, g_i) <= r_robot + r_goal."""
         d_sq = jnp.sum((state.positions - state.goals) ** 2, axis=-1)

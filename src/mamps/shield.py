@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.system import MultiAgentSystem, State
+from mamps.system import MultiAgentSystem, State, step_checks
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
 """Shield methods by name (see `Shield`)."""
@@ -66,8 +66,12 @@ class _Search(eqx.Module):
 # --------------------------------------------------------------------------- Algorithm 2
 
 
-def _rollout(system: MultiAgentSystem, state: State, safe0: Array, horizon: int) -> Array:
-    """The eta_rec of Algorithm 2 from x_0 = `state`, given eta_safe at x_0 (`safe0`).
+def _rollout(
+    system: MultiAgentSystem, state: State, safe0: Array, stable0: Array, horizon: int
+) -> Array:
+    """The eta_rec of Algorithm 2 from x_0 = `state`.
+
+    `safe0` is eta_safe at x_0 and `stable0` is safe0 & stable(x_0).
 
     The loop stops as soon as every agent is decided (recoverable already, or unsafe already:
     neither can change later), so the result equals the full-length check over
@@ -79,15 +83,16 @@ def _rollout(system: MultiAgentSystem, state: State, safe0: Array, horizon: int)
 
     def body(r: _Rollout) -> _Rollout:
         nxt = system.step(r.state, system.backup(r.state))
-        safe = r.safe & system.safe_step(r.state, nxt)
-        recoverable = r.recoverable | (safe & system.stable(nxt))
+        ok, ok_stable = step_checks(system, r.state, nxt)
+        safe = r.safe & ok
+        recoverable = r.recoverable | (r.safe & ok_stable)
         return _Rollout(state=nxt, safe=safe, recoverable=recoverable, t=r.t + 1)
 
     safe0 = jnp.asarray(safe0, bool)
     start = _Rollout(
         state=state,
         safe=safe0,
-        recoverable=safe0 & system.stable(state),
+        recoverable=safe0 & jnp.asarray(stable0, bool),
         t=jnp.asarray(0, jnp.int32),
     )
     return jax.lax.while_loop(cond, body, start).recoverable
@@ -101,7 +106,8 @@ def is_recoverable(system: MultiAgentSystem, state: State, horizon: int | None =
     at x_0 and on every step so far (`system.safe_step`, swept when the system says so).
     """
     horizon = _horizon(system, horizon)
-    return _rollout(system, state, system.safe(state), horizon)
+    safe0 = system.safe(state)
+    return _rollout(system, state, safe0, safe0 & system.stable(state), horizon)
 
 
 def _check(
@@ -121,7 +127,7 @@ def _check(
     learned = use_learned & finite
     actions = jnp.where(learned[:, None], proposed, backup)
     nxt = system.step(state, actions)
-    eta = _rollout(system, nxt, system.safe_step(state, nxt), horizon)
+    eta = _rollout(system, nxt, *step_checks(system, state, nxt), horizon)
     return eta & (finite | ~use_learned)
 
 

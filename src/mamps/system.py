@@ -21,6 +21,11 @@ class MultiAgentSystem(Protocol):
 
     Every method is pure and traceable by JAX (jit, vmap, scan). Per-agent arrays have the
     agent axis first.
+
+    Optional: a system may also define `step_checks(state, next_state) -> (ok, ok_stable)`
+    returning exactly `(safe_step(state, next_state), safe_step(...) & stable(next_state))`,
+    computed more cheaply (a backup rollout needs both at every step). The shield calls it
+    through `step_checks` below when it exists.
     """
 
     @property
@@ -65,3 +70,17 @@ class MultiAgentSystem(Protocol):
     def backup(self, state: State) -> Array:
         """The backup policy's actions (N, action_dim): recover, and keep stable agents stable."""
         ...
+
+
+def step_checks(system: MultiAgentSystem, state: State, next_state: State) -> tuple[Array, Array]:
+    """(ok, ok & stable(next_state)) with ok = `system.safe_step(state, next_state)`.
+
+    Uses the system's own `step_checks` when it defines one (a fused, cheaper computation of
+    the same two arrays), else the two protocol calls.
+    """
+    fused = getattr(system, "step_checks", None)
+    if fused is not None:
+        ok, ok_stable = fused(state, next_state)
+        return ok, ok_stable
+    ok = system.safe_step(state, next_state)
+    return ok, ok & system.stable(next_state)
