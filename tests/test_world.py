@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mamps import CarState, CarWorld
-from mamps.cars import PLACEMENT_DENSITY, _segment_min_dist_sq
+from mamps.cars import PLACEMENT_DENSITY, _segment_within
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -382,23 +382,27 @@ def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one() -> None:
 # ----------------------------------------------------------------------------- safety
 
 
-def test_closest_approach_formula_matches_dense_subsampling() -> None:
+def test_closest_approach_test_matches_dense_subsampling() -> None:
     rng = np.random.default_rng(0)
-    rel0 = rng.normal(size=(1000, 2)) * rng.choice([0.01, 0.3, 3.0], size=(1000, 1))
-    rel1 = rel0 + rng.normal(size=(1000, 2)) * rng.choice([0.0, 0.01, 0.3, 3.0], size=(1000, 1))
-    rel1[:100] = rel0[:100]  # no relative motion
-    rel1[100:200] = -rel0[100:200]  # straight through each other
-    r0, r1 = jnp.asarray(rel0, jnp.float32), jnp.asarray(rel1, jnp.float32)
-    got = np.asarray(_segment_min_dist_sq(r0[:, 0], r0[:, 1], r1[:, 0], r1[:, 1]), np.float64)
+    rel0 = rng.normal(size=(4000, 2)) * rng.choice([0.01, 0.3, 3.0], size=(4000, 1))
+    rel1 = rel0 + rng.normal(size=(4000, 2)) * rng.choice([0.0, 0.01, 0.3, 3.0], size=(4000, 1))
+    rel1[:400] = rel0[:400]  # no relative motion
+    rel1[400:800] = -rel0[400:800]  # straight through each other
     s = np.linspace(0.0, 1.0, 4001)
     pts = rel0[:, None] + s[None, :, None] * (rel1 - rel0)[:, None]
-    dense = np.min(np.sum(pts**2, axis=-1), axis=1)
+    dense = np.min(np.sum(pts**2, axis=-1), axis=1)  # an upper bound of the true minimum
     seg_sq = np.sum((rel1 - rel0) ** 2, axis=-1)
+    lower = dense - seg_sq * (s[1] - s[0]) ** 2  # and a lower bound
+    clear_sq = dense * rng.uniform(0.5, 1.5, 4000)  # thresholds around each minimum
+    r0, r1 = jnp.asarray(rel0, jnp.float32), jnp.asarray(rel1, jnp.float32)
+    got = np.asarray(
+        _segment_within(r0[:, 0], r0[:, 1], r1[:, 0], r1[:, 1], jnp.asarray(clear_sq, jnp.float32))
+    )
     scale = np.maximum(np.sum(rel0**2, axis=-1), np.sum(rel1**2, axis=-1))
     tol = 1e-5 * scale + 1e-9
-    assert np.all(got <= dense + tol)  # never misses an approach the samples see
-    assert np.all(got >= dense - seg_sq * (s[1] - s[0]) ** 2 - tol)  # and is not too low
-    np.testing.assert_allclose(got[100:200], 0.0, atol=1e-6)
+    assert np.all(got[dense < clear_sq - tol])  # never misses an approach the samples see
+    assert not np.any(got[lower > clear_sq + tol])  # and never sees one that is not there
+    assert 0.3 < got.mean() < 0.7
 
 
 def test_swept_sees_a_corner_cut_that_sampled_misses() -> None:
