@@ -487,7 +487,9 @@ def _pairwise(a: Array, b: Array) -> tuple[Array, Array]:
     return a[:, 0, None] - b[None, :, 0], a[:, 1, None] - b[None, :, 1]
 
 
-def _segment_within(x0: Array, y0: Array, x1: Array, y1: Array, clear_sq: Array) -> Array:
+def _segment_within(
+    x0: Array, y0: Array, x1: Array, y1: Array, clear_sq: Array | np.ndarray
+) -> Array:
     """Whether r(s) = (x0, y0) + s ((x1, y1) - (x0, y0)) has |r(s)|^2 < clear_sq for an s in [0, 1].
 
     This is the closed-form closest approach of a relative motion that is linear in time over
