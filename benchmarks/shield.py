@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mamps import CarState, CarWorld, Shield
+from mamps.evaluate import decision_latency
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import reference_shield as ref  # noqa: E402  (the tests' literal transcription)
@@ -84,22 +85,6 @@ def describe(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
         f"{v.max():.2f}, {np.mean(v > 0):.0%} of cars moving; MAMPS intervenes on "
         f"{intervened.mean():.0%}, {np.asarray(info.iterations).mean():.2f} checks/decision"
     )
-
-
-def latency_us(fn, states: CarState, proposed: jax.Array, calls: int) -> tuple[float, float]:
-    """Median and p99 of single-state calls, cycling through the states."""
-    count = len(proposed)
-    one = [jax.tree.map(lambda x, i=i: x[i], states) for i in range(count)]
-    props = [proposed[i] for i in range(count)]
-    for i in range(min(count, 50)):
-        jax.block_until_ready(fn(one[i], props[i]))
-    times = np.empty(calls)
-    for k in range(calls):
-        i = k % count
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(one[i], props[i]))
-        times[k] = time.perf_counter() - t0
-    return float(np.median(times) * 1e6), float(np.quantile(times, 0.99) * 1e6)
 
 
 def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, count: int) -> float:
@@ -169,7 +154,7 @@ def main() -> None:
     states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
     shield4 = Shield(world4, "mamps")
     if args.async_dispatch:  # child process: only the headline number, as JSON
-        med, p99 = latency_us(jax.jit(shield4), states4, proposed4, args.calls)
+        med, p99 = decision_latency(shield4, states4, proposed4, args.calls)
         print(json.dumps({"median": med, "p99": p99}))
         return
 
@@ -181,7 +166,7 @@ def main() -> None:
     print(f"parity with the literal transcription: {checked} decisions agree", file=sys.stderr)
     table = Table()
 
-    med, p99 = latency_us(jax.jit(shield4), states4, proposed4, args.calls)
+    med, p99 = decision_latency(shield4, states4, proposed4, args.calls)
     np_med = numpy_latency_us(world4, states4, proposed4, count=40)
     note = f"{np_med / med:.0f}x faster; targets <= 50 us, >= 100x"
     table.add("mamps N=4 M=4, batch 1, median / p99 (us)", f"{med:.1f} / {p99:.1f}",
@@ -190,7 +175,7 @@ def main() -> None:
     table.add("same, JAX default async dispatch (us)",
               f"{child['median']:.1f} / {child['p99']:.1f}", "", "fresh process")  # fmt: skip
     for method in ("naive", "none"):
-        m_med, m_p99 = latency_us(jax.jit(Shield(world4, method)), states4, proposed4, args.calls)
+        m_med, m_p99 = decision_latency(Shield(world4, method), states4, proposed4, args.calls)
         table.add(f"{method} N=4 M=4, batch 1 (us)", f"{m_med:.1f} / {m_p99:.1f}")
 
     batch = 1024
@@ -208,7 +193,7 @@ def main() -> None:
         states, proposed = mid_episode_states(world, episodes=2, steps=300, every=14)
         print(f"N={n} M={m} states: {describe(world, states, proposed)}", file=sys.stderr)
         calls = max(200, args.calls // (4 if n <= 16 else 25))
-        med, p99 = latency_us(jax.jit(Shield(world, "mamps")), states, proposed, calls)
+        med, p99 = decision_latency(Shield(world, "mamps"), states, proposed, calls)
         np_med = numpy_latency_us(world, states, proposed, count=5 if n <= 16 else 2)
         note = "target <= 2 ms" if n == 64 else ""
         table.add(f"mamps N={n} M={m} arena {half}, batch 1 (us)", f"{med:.0f} / {p99:.0f}",
@@ -218,7 +203,7 @@ def main() -> None:
         world = CarWorld(n_agents=n, n_obstacles=4, arena_half_width=1.0 if n <= 4 else 1.2)
         states, proposed = mid_episode_states(world, episodes=2, steps=300, every=14)
         calls = max(200, args.calls // (5 if n <= 4 else 25))
-        med, p99 = latency_us(jax.jit(Shield(world, "exact")), states, proposed, calls)
+        med, p99 = decision_latency(Shield(world, "exact"), states, proposed, calls)
         table.add(f"exact N={n} M=4, batch 1 (us)", f"{med:.0f} / {p99:.0f}", "",
                   f"{2**n} configurations per decision")  # fmt: skip
     table.show()

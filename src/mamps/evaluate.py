@@ -198,20 +198,28 @@ def wilson_interval(hits: int, trials: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def decision_latency(shield: Any, states: CarState, proposed: Array) -> tuple[float, float]:
+def decision_latency(
+    shield: Any, states: CarState, proposed: Array, calls: int | None = None
+) -> tuple[float, float]:
     """Median and p99 (microseconds) of jit-compiled batch-1 shield decisions on given states.
 
-    `states` and `proposed` carry a leading sample axis; each sample is one timed call.
+    `states` and `proposed` carry a leading sample axis. Each timed call decides one sample
+    (`jax.jit(shield)`, then `block_until_ready`), cycling through the samples for `calls`
+    calls (default: one per sample), after a warm-up on up to 50 of them.
     """
     decide = jax.jit(shield)
-    first = jax.tree.map(lambda a: a[0], (states, proposed))
-    jax.block_until_ready(decide(*first))
-    times = []
-    for i in range(proposed.shape[0]):
-        state_i, proposed_i = jax.tree.map(lambda a, i=i: jnp.asarray(a[i]), (states, proposed))
-        jax.block_until_ready(proposed_i)
+    count = proposed.shape[0]
+    samples = [
+        jax.block_until_ready(jax.tree.map(lambda a, i=i: jnp.asarray(a[i]), (states, proposed)))
+        for i in range(count)
+    ]
+    for sample in samples[:50]:
+        jax.block_until_ready(decide(*sample))
+    calls = count if calls is None else calls
+    us = np.empty(calls)
+    for k in range(calls):
+        sample = samples[k % count]
         t0 = time.perf_counter()
-        jax.block_until_ready(decide(state_i, proposed_i))
-        times.append(time.perf_counter() - t0)
-    us = np.asarray(times) * 1e6
+        jax.block_until_ready(decide(*sample))
+        us[k] = (time.perf_counter() - t0) * 1e6
     return float(np.median(us)), float(np.percentile(us, 99))
