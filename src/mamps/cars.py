@@ -342,8 +342,11 @@ class CarWorld:
         """Squared clearances (N + M,) to [agents..., obstacles...] and the (N, N + M) mask.
 
         The mask leaves out each agent itself. Agents and obstacles are tested as one
-        (N, N + M) matrix of neighbours: one fused kernel per test instead of two (measured
-        4x faster at N = 64 on XLA CPU).
+        (N, N + M) matrix of neighbours. Besides being one kernel instead of two, this avoids
+        a slow path of XLA's CPU backend: the self-pairwise (N, N) kernel `p_i - p_j` of one
+        array against itself ran 3-5x slower than the same work against the concatenated
+        neighbours (measured at N = 64 with jax 0.10.2: 20-35 us against 6.8 us per swept
+        check, obstacles included).
         """
         n, m = self.n_agents, self.n_obstacles
         clear = np.concatenate(
