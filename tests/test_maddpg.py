@@ -426,3 +426,13 @@ def test_short_training_improves_return(tmp_path):
     state = train(world, cfg, tmp_path / "learn", progress=False)
     after = evaluate(state.nets.actors, keys)
     assert after.mean_return > before + 50, (before, after.mean_return)
+
+
+def test_metrics_counters_are_written_as_exact_integers():
+    # "%.6g" would write 1550080 as 1.55008e+06, which int() cannot read back on --resume.
+    from mamps.maddpg.run import _cell
+
+    assert _cell("env_steps", 1_550_080.0) == "1550080"
+    assert _cell("updates", 12_345_678.0) == "12345678"
+    assert _cell("wall_s", 1234.5678) == "1234.57"
+    assert _cell("eval_pr_goal", float("nan")) == ""

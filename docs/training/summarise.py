@@ -41,11 +41,11 @@ def main() -> None:
             with open(metrics, newline="") as f:
                 last = list(csv.DictReader(f))[-1]
             row.update(
-                env_steps=int(last["env_steps"]),
-                updates=int(last["updates"]),
+                env_steps=int(float(last["env_steps"])),
+                updates=int(float(last["updates"])),
                 wall_s=float(last["wall_s"]),
                 cpu_s=float(last["cpu_s"] or 0),
-                steps_per_s=int(last["env_steps"]) / float(last["wall_s"]),
+                steps_per_s=float(last["env_steps"]) / float(last["wall_s"]),
             )
         results[name] = row
         print(name, json.dumps(row))

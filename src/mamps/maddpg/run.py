@@ -57,6 +57,7 @@ CHECKPOINT, POLICY, BEST, CONFIG, METRICS, CURVE = (
     "metrics.csv",
     "curve.png",
 )
+INTEGER_COLUMNS = ("env_steps", "updates")
 LOG_EVERY = 10_000
 """Environment steps between rows of training metrics."""
 
@@ -125,7 +126,7 @@ class _Log:
         rows: list[dict[str, str]] = []
         if keep_until is not None and path.is_file():
             with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= keep_until]
+                rows = [r for r in csv.DictReader(f) if int(float(r["env_steps"])) <= keep_until]
         self.file = open(path, "w", newline="")  # noqa: SIM115 - closed by close()
         self.writer = csv.DictWriter(self.file, fieldnames=COLUMNS)
         self.writer.writeheader()
@@ -145,12 +146,7 @@ class _Log:
             pass
 
     def row(self, values: dict[str, float]) -> None:
-        self.writer.writerow(
-            {
-                k: ("" if k not in values or not math.isfinite(values[k]) else f"{values[k]:.6g}")
-                for k in COLUMNS
-            }
-        )
+        self.writer.writerow({k: _cell(k, values.get(k, math.nan)) for k in COLUMNS})
         self.file.flush()
         if self.tb is not None:
             for k, v in values.items():
@@ -161,6 +157,13 @@ class _Log:
         self.file.close()
         if self.tb is not None:
             self.tb.close()
+
+
+def _cell(column: str, value: float) -> str:
+    """A CSV cell: counters as exact integers, other values to 6 significant digits."""
+    if not math.isfinite(value):
+        return ""
+    return str(int(value)) if column in INTEGER_COLUMNS else f"{value:.6g}"
 
 
 class _Window:
