@@ -216,3 +216,30 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
     assert all(r["pr_safe"] == 1.0 for r in rows if r["method"] == "mamps")
     with pytest.raises(SystemExit, match="overwrite"):
         reproduce_command(episodes=2, out=out)
+
+
+def test_unshielded_episodes_without_checks_match_method_none_and_trainer_outcomes() -> None:
+    # shield=None (the trainer's held-out evaluation) runs the same episodes as method "none",
+    # without spending a check; the trainer's outcomes are these episodes' per-agent results.
+    from mamps.baselines import random_policy
+    from mamps.evaluate import episode_keys, make_shield, run_episodes
+    from mamps.maddpg.evaluation import outcomes
+
+    world = CarWorld(n_agents=3, n_obstacles=3)
+    keys = episode_keys(5, 8)
+    policy = random_policy(world)
+    free = run_episodes(world, policy, None, keys, steps=60)
+    none = run_episodes(world, policy, make_shield(world, "none"), keys, steps=60)
+    np.testing.assert_array_equal(free.steps.agents, none.steps.agents)
+    np.testing.assert_array_equal(free.steps.safe, none.steps.safe)
+    assert np.all(free.steps.iterations == 0) and np.all(none.steps.iterations == 1)
+    result = outcomes(free)
+    rows = episode_rows(free)
+    assert [int(r) for r in np.asarray(result.safe).sum(axis=1)] == [r["agents_safe"] for r in rows]
+    assert [int(r) for r in np.asarray(result.reached).sum(axis=1)] == [
+        r["agents_reached"] for r in rows
+    ]
+    np.testing.assert_allclose(
+        np.asarray(result.returns).sum(axis=1), [r["return"] for r in rows], rtol=1e-5
+    )
+    assert not np.all(result.safe)  # the random policy does collide here

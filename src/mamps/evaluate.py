@@ -74,7 +74,11 @@ def make_shield(world: CarWorld, method: str, horizon: int | None = None) -> Any
 
 
 def episode_fn(world: CarWorld, policy: Policy, shield: Any, steps: int):
-    """`run(key) -> Episode` for one episode of `steps` shielded steps."""
+    """`run(key) -> Episode` for one episode of `steps` shielded steps.
+
+    `shield=None` runs the policy without a shield and without any recoverability check
+    (`iterations` 0, `certified` False); method "none" instead reports what a check would say.
+    """
     judge = dataclasses.replace(world, safety="swept")
 
     def run(key: Array) -> Episode:
@@ -83,18 +87,28 @@ def episode_fn(world: CarWorld, policy: Policy, shield: Any, steps: int):
 
         def body(state: CarState, t: Array) -> tuple[CarState, StepRecord]:
             proposed = policy(state, jax.random.fold_in(key_policy, t))
-            actions, info = shield(state, proposed)
+            if shield is None:
+                actions = jnp.asarray(proposed, jnp.float32)
+                use_learned = jnp.ones(world.n_agents, bool)
+                iterations, certified = jnp.asarray(0), jnp.asarray(False)
+            else:
+                actions, info = shield(state, proposed)
+                use_learned, iterations, certified = (
+                    info.use_learned,
+                    info.iterations,
+                    info.certified,
+                )
             nxt = world.step(state, actions)
             record = StepRecord(
                 agents=nxt.agents,
                 actions=actions,
-                use_learned=info.use_learned,
+                use_learned=use_learned,
                 safe=judge.safe_step(state, nxt),
                 safe_sampled=world.safe(nxt),
                 reached=world.reached(nxt),
                 reward=world.reward(state, actions, nxt),
-                iterations=jnp.asarray(info.iterations, jnp.int32),
-                certified=jnp.asarray(info.certified, bool),
+                iterations=jnp.asarray(iterations, jnp.int32),
+                certified=jnp.asarray(certified, bool),
             )
             return nxt, record
 

@@ -9,7 +9,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from mamps.cars import CarState, CarWorld
+from mamps.baselines import observation_policy
+from mamps.cars import CarWorld
+from mamps.evaluate import Episode, episode_fn
 from mamps.maddpg.train import EVAL_STREAM
 
 Policy = Callable[[Array], Array]
@@ -20,7 +22,7 @@ class EvalResult(eqx.Module):
     """Per-agent-episode outcomes of a batch of evaluation episodes."""
 
     reached: Array  # (K, N) bool: agent reached its goal at some step of episode k
-    safe: Array  # (K, N) bool: agent was safe (world.safe) at every state of episode k
+    safe: Array  # (K, N) bool: agent was safe at the start and on every (swept) step of episode k
     returns: Array  # (K, N) float32: undiscounted return of agent in episode k
 
     @property
@@ -44,21 +46,24 @@ def eval_keys(seed: int, episodes: int) -> Array:
     return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM), episodes)
 
 
+def outcomes(episodes: Episode) -> EvalResult:
+    """Per-agent outcomes of one episode or a batch of them (`mamps.evaluate.Episode`)."""
+    steps = episodes.steps
+    return EvalResult(
+        reached=episodes.start_reached | jnp.any(steps.reached, axis=-2),
+        safe=episodes.start_safe & jnp.all(steps.safe, axis=-2),
+        returns=jnp.sum(steps.reward, axis=-2),
+    )
+
+
 def rollout_outcomes(world: CarWorld, policy: Policy, key: Array) -> EvalResult:
-    """One unshielded episode of `episode_steps` steps from `world.reset(key)` (unbatched)."""
-    start = world.reset(key)
+    """One unshielded episode of `episode_steps` steps (unbatched).
 
-    def body(c: tuple[CarState, Array, Array, Array], _: None) -> tuple[tuple, None]:
-        s, reached, safe, ret = c
-        actions = policy(world.observe(s))
-        nxt = world.step(s, actions)
-        ret = ret + world.reward(s, actions, nxt)
-        return (nxt, reached | world.reached(nxt), safe & world.safe(nxt), ret), None
-
-    n = world.n_agents
-    init = (start, world.reached(start), world.safe(start), jnp.zeros(n))
-    (_, reached, safe, ret), _ = jax.lax.scan(body, init, None, length=world.episode_steps)
-    return EvalResult(reached=reached, safe=safe, returns=ret)
+    It runs the same episode program as `mamps evaluate` (`mamps.evaluate.episode_fn` with no
+    shield and no checks). Safe means swept-safe at every step (no contact between samples either).
+    """
+    run = episode_fn(world, observation_policy(world, policy), None, world.episode_steps)
+    return outcomes(run(key))
 
 
 def evaluate_policy(world: CarWorld, policy: Policy, keys: Array) -> EvalResult:
