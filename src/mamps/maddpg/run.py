@@ -132,9 +132,9 @@ class _Log:
         self.writer.writeheader()
         self.writer.writerows(rows)
         self.file.flush()
+        # The best held-out Pr(goal) of the rows kept: the score of best_policy.eqx so far.
         scores = [float(r["eval_pr_goal"]) for r in rows if r.get("eval_pr_goal")]
         self.best = max(scores, default=-math.inf)
-        """The best held-out Pr(goal) of the rows kept (the run's best policy so far)."""
         self.wall_offset = float(rows[-1]["wall_s"]) if rows else 0.0
         self.cpu_offset = float(rows[-1].get("cpu_s") or 0) if rows else 0.0
         self.tb: Any = None
