@@ -6,6 +6,7 @@ import functools
 import math
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +51,15 @@ def random_states(world: CarWorld, seed: int, count: int) -> CarState:
         t=jnp.zeros(count, jnp.int32),
         invalid_action=jnp.zeros((count, n), bool),
     )
+
+
+def index(state: CarState, b: int | slice) -> CarState:
+    """Element (or slice) b of a batched state."""
+    return jax.tree.map(lambda a: a[b], state)
+
+
+def with_agents(state: CarState, agents: jax.Array) -> CarState:
+    return eqx.tree_at(lambda s: s.agents, state, agents)
 
 
 def random_actions(world: CarWorld, seed: int, shape: tuple[int, ...]) -> np.ndarray:
@@ -327,6 +337,99 @@ def test_fast_tan_is_float32_accurate() -> None:
     ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
     assert np.max(np.abs(got - want) / ulp) <= 2.0
     assert np.all(np.sign(got) == np.sign(x)) and float(_tan_quarter_pi(jnp.float32(0))) == 0.0
+
+
+def test_fast_sincos_is_float32_accurate() -> None:
+    # The step's polynomial sin and cos against float64 on their whole range: random points,
+    # a dense grid near 0 and the float32 neighbours of multiples of pi/2 (the reduction's
+    # hardest inputs). Absolute error within 8e-8 (NumPy's float32 sin and cos: about 7e-8).
+    from mamps.cars import SINCOS_LIMIT, _sincos_poly
+
+    rng = np.random.default_rng(0)
+    near = (np.arange(-5215, 5216) * (math.pi / 2)).astype(np.float32)
+    x = np.concatenate(
+        [
+            rng.uniform(-SINCOS_LIMIT, SINCOS_LIMIT, 2_000_000),
+            np.linspace(-10.0, 10.0, 400_001),
+            [SINCOS_LIMIT, -SINCOS_LIMIT, 0.0, -0.0],
+        ]
+    ).astype(np.float32)
+    x = np.concatenate([x, near, np.nextafter(near, np.inf), np.nextafter(near, -np.inf)])
+    assert np.max(np.abs(x)) <= SINCOS_LIMIT
+    s, c = (np.asarray(a, np.float64) for a in jax.jit(_sincos_poly)(jnp.asarray(x)))
+    assert np.max(np.abs(s - np.sin(x.astype(np.float64)))) <= 8e-8
+    assert np.max(np.abs(c - np.cos(x.astype(np.float64)))) <= 8e-8
+
+
+def test_step_values_do_not_depend_on_batching() -> None:
+    # The step branches on whole batches (polynomial sin/cos only when every heading is
+    # within SINCOS_LIMIT); its values must not: unbatched, small and large vmaps, nested
+    # vmaps and batches mixing in- and out-of-range headings agree bit for bit, and stay
+    # with the literal equations out of range too.
+    from mamps.cars import COND_MIN_AGENTS, SINCOS_LIMIT
+
+    world = CarWorld(n_agents=4, n_obstacles=2)
+    count = 2 * COND_MIN_AGENTS
+    states = random_states(world, 21, count)
+    far = np.float32(SINCOS_LIMIT)
+    headings = np.array([far, -far, np.nextafter(far, np.inf), 1e4, -3e5, 1e7, 2.5e9, -1e30])
+    mixed = states.agents.at[1::2, :, 3].set(
+        jnp.asarray(np.resize(headings, (count // 2, world.n_agents)), jnp.float32)
+    )
+    actions = jnp.asarray(random_actions(world, 22, (count, world.n_agents)))
+    single = jax.jit(world.step)
+    for agents in (states.agents, mixed):
+        batch = with_agents(states, agents)
+        one_by_one = np.stack([single(index(batch, b), actions[b]).agents for b in range(count)])
+        large = jax.jit(jax.vmap(world.step))(batch, actions).agents
+        small = jax.jit(jax.vmap(world.step))(index(batch, slice(0, 2)), actions[:2]).agents
+        nested = jax.jit(jax.vmap(jax.vmap(world.step)))(
+            jax.tree.map(lambda a: a.reshape(8, count // 8, *a.shape[1:]), batch),
+            actions.reshape(8, count // 8, *actions.shape[1:]),
+        ).agents.reshape(large.shape)
+        np.testing.assert_array_equal(large, one_by_one)
+        np.testing.assert_array_equal(small, one_by_one[:2])
+        np.testing.assert_array_equal(nested, one_by_one)
+    got = np.asarray(large, np.float64)
+    ag, ac = np.asarray(mixed, np.float64), np.asarray(actions, np.float64)
+    want = np.stack([literal_step(world, ag[b], ac[b]) for b in range(count)])
+    np.testing.assert_allclose(got[..., :3], want[..., :3], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[..., 3], want[..., 3], rtol=1e-6, atol=1e-5)
+
+
+def test_step_gradients_are_those_of_the_equations() -> None:
+    # Autodiff through the dispatched step (unbatched and vmapped) gives the gradient of the
+    # plain formula with jnp.sin and jnp.cos.
+    world = CarWorld(n_agents=3, n_obstacles=1)
+    states = random_states(world, 31, 96)
+    actions = jnp.asarray(random_actions(world, 32, (96, world.n_agents))) * 0.4
+
+    def loss(agents: jax.Array, acts: jax.Array, plain: bool) -> jax.Array:
+        accel = jnp.clip(acts[..., 0], -world.max_accel, world.max_accel)
+        steer = jnp.clip(acts[..., 1], -world.max_steer, world.max_steer)
+        x, y, v, th = (agents[..., i] for i in range(4))
+        if plain:
+            nxt = jnp.stack(
+                [
+                    x + v * jnp.cos(th) * world.dt,
+                    y + v * jnp.sin(th) * world.dt,
+                    jnp.clip(v + accel * world.dt, 0.0, world.max_speed),
+                    th + v / world.wheelbase * jnp.tan(steer) * world.dt,
+                ],
+                axis=-1,
+            )
+        else:
+            nxt = world.step(with_agents(index(states, 0), agents), acts).agents
+        return jnp.sum(nxt * jnp.array([1.0, -2.0, 3.0, 0.5]))
+
+    grad = jax.grad(loss, argnums=(0, 1))
+    got = jax.jit(jax.vmap(lambda a, u: grad(a, u, False)))(states.agents, actions)
+    want = jax.jit(jax.vmap(lambda a, u: grad(a, u, True)))(states.agents, actions)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+    g0 = grad(states.agents[0], actions[0], False)
+    np.testing.assert_allclose(g0[0], want[0][0], rtol=1e-5, atol=1e-6)
+    assert np.all(np.isfinite(got[0])) and np.any(got[1] != 0)
 
 
 def test_one_step_by_hand() -> None:

@@ -8,7 +8,9 @@ It implements `mamps.MultiAgentSystem`, which is all the shield sees of it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
 from typing import Literal
 
 import equinox as eqx
@@ -297,17 +299,7 @@ class CarWorld:
         accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
         steer = jnp.clip(actions[:, 1], -self.max_steer, self.max_steer)
         # 2) integrate (explicit Euler, float32)
-        x, y, v, theta = (state.agents[:, i] for i in range(4))
-        dt = F32(self.dt)
-        agents = jnp.stack(
-            [
-                x + v * jnp.cos(theta) * dt,
-                y + v * jnp.sin(theta) * dt,
-                jnp.clip(v + accel * dt, F32(0), F32(self.max_speed)),
-                theta + (v / F32(self.wheelbase)) * self._tan_steer(steer) * dt,
-            ],
-            axis=-1,
-        )
+        agents = self._integrate(state.agents, accel, steer)
         return CarState(
             agents=agents,
             goals=state.goals,
@@ -315,6 +307,65 @@ class CarWorld:
             t=state.t + 1,
             invalid_action=invalid,
         )
+
+    def _euler(self, agents: Array, accel: Array, steer: Array, sincos: _SinCos) -> Array:
+        """The Euler step's formula over any leading axes, with `sincos` for the heading."""
+        x, y, v, theta = (agents[..., i] for i in range(4))
+        dt = F32(self.dt)
+        sin, cos = sincos(theta)
+        return jnp.stack(
+            [
+                x + v * cos * dt,
+                y + v * sin * dt,
+                jnp.clip(v + accel * dt, F32(0), F32(self.max_speed)),
+                theta + (v / F32(self.wheelbase)) * self._tan_steer(steer) * dt,
+            ],
+            axis=-1,
+        )
+
+    def _integrate(self, agents: Array, accel: Array, steer: Array) -> Array:
+        """`_euler` with the heading's sin and cos by `_sincos`, dispatched for speed.
+
+        The values are always those of `_sincos`, elementwise: Cephes' polynomials while
+        |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches both
+        are computed and selected; under a `vmap` of COND_MIN_AGENTS agents or more one
+        `lax.cond` over the whole batch skips XLA's sin and cos when every heading is in range
+        (always, in practice: a car turning as hard as it can takes over 10,000 steps to wind
+        up 8192 rad), and XLA fuses the step into one polynomial kernel. That made a batch-1024
+        step 2.4x faster (benchmarks/world_step.py). Autodiff sees the plain formula with
+        jnp.sin and jnp.cos.
+        """
+
+        @jax.custom_batching.custom_vmap
+        def dispatch(a: Array, u: Array, d: Array) -> Array:
+            return self._euler(a, u, d, _sincos)
+
+        @dispatch.def_vmap
+        def batched(
+            size: int, in_batched: list[bool], a: Array, u: Array, d: Array
+        ) -> tuple[Array, bool]:
+            a, u, d = (
+                x if b else jnp.broadcast_to(x, (size, *x.shape))
+                for x, b in zip((a, u, d), in_batched, strict=True)
+            )
+            if u.size < COND_MIN_AGENTS:
+                return dispatch(a, u, d), True
+            in_range = jnp.all(jnp.abs(a[..., 3]) <= SINCOS_LIMIT)
+            fast = functools.partial(self._euler, sincos=_sincos_poly)
+            return jax.lax.cond(in_range, fast, dispatch, a, u, d), True
+
+        @jax.custom_jvp
+        def integrate(a: Array, u: Array, d: Array) -> Array:
+            return dispatch(a, u, d)
+
+        @integrate.defjvp
+        def integrate_jvp(
+            primals: tuple[Array, Array, Array], tangents: tuple[Array, Array, Array]
+        ) -> tuple[Array, Array]:
+            plain = functools.partial(self._euler, sincos=_sincos_xla)
+            return integrate(*primals), jax.jvp(plain, primals, tangents)[1]
+
+        return integrate(agents, accel, steer)
 
     def _tan_steer(self, steer: Array) -> Array:
         """The tangent of a clipped steering angle, to float32 accuracy.
@@ -479,6 +530,64 @@ def _tan_quarter_pi(x: Array) -> Array:
     for c in _TANF[1:]:
         p = p * z + F32(c)
     return x + x * z * p
+
+
+_SinCos = Callable[[Array], tuple[Array, Array]]
+
+SINCOS_LIMIT = 8192.0
+"""|theta| up to which the step takes sin and cos from Cephes' float32 polynomials."""
+COND_MIN_AGENTS = 64
+"""Batched agents from which the step branches (one `lax.cond`) instead of selecting."""
+
+_SINF = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
+_COSF = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
+_PIO4F = (0.78515625, 2.4187564849853515625e-4, 3.77489497744594108e-8)
+"""Cephes `sinf`/`cosf` coefficients and pi/4 in three parts (S. L. Moshier, Cephes)."""
+
+
+def _sincos_poly(x: Array) -> tuple[Array, Array]:
+    """The sine and cosine of x in float32 by Cephes' `sinf`/`cosf`, for |x| <= SINCOS_LIMIT only.
+
+    |x| is reduced by the nearest even multiple j of pi/4 (Cody-Waite: pi/4 in three parts,
+    the first two exact in 8 and 11 bits, so their products with an even j <= 10432 are exact),
+    both polynomials run on the remainder, and the quadrant picks and signs them. Absolute
+    error <= 8e-8 over the range (NumPy's float32 sin and cos: 7e-8; tests/test_world.py).
+    Beyond it the reduction loses accuracy.
+    """
+    ax = jnp.abs(x)
+    j = (ax * F32(4 / math.pi)).astype(jnp.int32)
+    j = j + (j & 1)
+    y = j.astype(F32)
+    z = ax
+    for part in _PIO4F:
+        z = z - y * F32(part)
+    zz = z * z
+    s = F32(_SINF[0])
+    for coef in _SINF[1:]:
+        s = s * zz + F32(coef)
+    s = s * zz * z + z
+    c = F32(_COSF[0])
+    for coef in _COSF[1:]:
+        c = c * zz + F32(coef)
+    c = c * zz * zz - F32(0.5) * zz + F32(1)
+    quadrant = (j >> 1) & 3  # |x| = quadrant * pi/2 + z (mod 2 pi)
+    odd = (quadrant & 1) == 1
+    sin_ax = jnp.where(odd, c, s)
+    sin_ax = jnp.where(quadrant >= 2, -sin_ax, sin_ax)
+    cos_ax = jnp.where(odd, s, c)
+    cos_ax = jnp.where((quadrant == 1) | (quadrant == 2), -cos_ax, cos_ax)
+    return jnp.where(x < 0, -sin_ax, sin_ax), cos_ax
+
+
+def _sincos_xla(x: Array) -> tuple[Array, Array]:
+    return jnp.sin(x), jnp.cos(x)
+
+
+def _sincos(x: Array) -> tuple[Array, Array]:
+    """The step's sin and cos: `_sincos_poly` within SINCOS_LIMIT, XLA's beyond (and NaN)."""
+    s, c = _sincos_poly(x)
+    ok = jnp.abs(x) <= SINCOS_LIMIT
+    return jnp.where(ok, s, jnp.sin(x)), jnp.where(ok, c, jnp.cos(x))
 
 
 def _pairwise(a: Array, b: Array) -> tuple[Array, Array]:
