@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import mamps
 from mamps.cars import CarWorld
 from mamps.cli import main
 from mamps.maddpg import buffer as rb
@@ -381,9 +382,13 @@ def test_cli_train_resume_and_refusal(tmp_path):
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
     assert config["world"]["n_agents"] == 1 and config["train"]["total_steps"] == 1024
+    assert config["code"]["mamps"] == mamps.__version__ and config["code"]["jax"] == jax.__version__
+    started = config["code"]
     with pytest.raises(ValueError, match="already exists"):
         main([*args, "--steps", "1024"])
     main([*args, "--steps", "2048", "--resume"])
+    config = json.loads((out / "config.json").read_text())
+    assert config["code"] == started and "resumed_with" not in config  # same code resumed
     header, _ = ckpt.read_header(out / "checkpoint.eqx")
     assert header.env_steps == 2048
     steps = _csv_steps(out / "metrics.csv")
@@ -401,6 +406,27 @@ def test_cli_train_resume_and_refusal(tmp_path):
     assert ckpt.read_header(out / "checkpoint.eqx")[0].env_steps == 512
     with pytest.raises(ValueError, match="--steps"):
         main([*args, "--steps", "0", "--force"])
+
+
+def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypatch):
+    from mamps.maddpg import run
+
+    here = run.code_version()
+    assert here["git_commit"] is None or len(here["git_commit"]) == 40
+    path, world, cfg = (
+        tmp_path / "config.json",
+        CarWorld(n_agents=1, n_obstacles=0),
+        preset("default", 1),
+    )
+    versions = iter([{"git_commit": "a"}, {"git_commit": "b"}, {"git_commit": "b"}])
+    monkeypatch.setattr(run, "code_version", lambda: next(versions))
+    run._write_config(path, world, cfg, resume=False)
+    run._write_config(path, world, cfg, resume=True)
+    run._write_config(path, world, cfg, resume=True)
+    config = json.loads(path.read_text())
+    assert config["code"] == {"git_commit": "a"}
+    assert config["resumed_with"] == [{"git_commit": "b"}]
+    assert config["train"] == cfg.to_json() and config["world"]["n_agents"] == 1
 
 
 # ----------------------------------------------------------------------------- learning

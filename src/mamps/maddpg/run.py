@@ -1,9 +1,9 @@
 """A training run on disk: output folder, progress bar, metrics CSV, checkpoints, curve.
 
-Folder layout (`out/`): config.json (world + trainer), metrics.csv, checkpoint.eqx (the
-resumable state, rewritten on a schedule), policy.eqx (the final actors), best_policy.eqx
-(the actors of the evaluation with the highest held-out Pr(goal) so far, earliest on ties),
-curve.png, and tensorboard/ when tensorboardX is installed.
+Folder layout (`out/`): config.json (world, trainer and the code that ran it), metrics.csv,
+checkpoint.eqx (the resumable state, rewritten on a schedule), policy.eqx (the final actors),
+best_policy.eqx (the actors of the evaluation with the highest held-out Pr(goal) so far,
+earliest on ties), curve.png, and tensorboard/ when tensorboardX is installed.
 
 DDPG-style training is not monotone (a policy can get worse with more updates), so the run
 keeps the best evaluated actors too. The trainer's evaluation episodes come from their own PRNG
@@ -91,6 +91,61 @@ def _prepare_out(out: Path, resume: bool, force: bool) -> None:
         else:
             out.unlink()
     out.mkdir(parents=True, exist_ok=True)
+
+
+def code_version() -> dict[str, Any]:
+    """The code a run ran with: mamps, jax and jaxlib versions and the git commit.
+
+    `git_commit` is that of the mamps checkout (None outside one); `git_dirty` says whether it
+    had uncommitted changes to tracked files.
+
+    Bit-for-bit reproduction of a run needs the same code: a change of one ulp in the world's
+    step changes every later number of a training run.
+    """
+    import subprocess
+
+    import jaxlib
+
+    import mamps
+
+    info: dict[str, Any] = {
+        "mamps": mamps.__version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "git_commit": None,
+        "git_dirty": None,
+    }
+    src = Path(mamps.__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        done = subprocess.run(
+            ["git", *args], cwd=src, capture_output=True, text=True, timeout=10, check=True
+        )
+        return done.stdout.strip()
+
+    try:
+        info["git_commit"] = git("rev-parse", "HEAD")
+        info["git_dirty"] = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
+def _write_config(path: Path, world: CarWorld, cfg: TrainConfig, resume: bool) -> None:
+    """config.json; a resumed run keeps the code it started with and lists later code."""
+    config: dict[str, Any] = {"world": dataclasses.asdict(world), "train": cfg.to_json()}
+    code = code_version()
+    old = json.loads(path.read_text()) if resume and path.is_file() else {}
+    if "code" in old:
+        config["code"] = old["code"]
+        later = [c for c in old.get("resumed_with", []) if c != old["code"]]
+        if code != old["code"] and code not in later:
+            later.append(code)
+        if later:
+            config["resumed_with"] = later
+    else:
+        config["code"] = code
+    path.write_text(json.dumps(config, indent=2) + "\n")
 
 
 def _header(world: CarWorld, cfg: TrainConfig, state: TrainState, kind: str) -> ckpt.Header:
@@ -215,9 +270,7 @@ def train(
     out = Path(out)
     _prepare_out(out, resume, force)
     state = load_train_state(out / CHECKPOINT, world, cfg) if resume else init_state(world, cfg)
-    (out / CONFIG).write_text(
-        json.dumps({"world": dataclasses.asdict(world), "train": cfg.to_json()}, indent=2) + "\n"
-    )
+    _write_config(out / CONFIG, world, cfg, resume)
     log = _Log(out, keep_until=int(state.env_steps) if resume else None)
     iteration, evaluate = make_iteration(world, cfg), make_evaluator(world)
     keys = eval_keys(cfg.seed, cfg.eval_episodes)
