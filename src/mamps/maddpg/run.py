@@ -96,8 +96,8 @@ def _prepare_out(out: Path, resume: bool, force: bool) -> None:
 def code_version() -> dict[str, Any]:
     """The code a run ran with: mamps, jax and jaxlib versions and the git commit.
 
-    `git_commit` is that of the mamps checkout (None outside one); `git_dirty` says whether it
-    had uncommitted changes to tracked files.
+    `git_commit` is that of the mamps checkout (None outside one); `git_dirty` says whether
+    the package's tracked files had uncommitted changes.
 
     Bit-for-bit reproduction of a run needs the same code: a change of one ulp in the world's
     step changes every later number of a training run.
@@ -125,7 +125,7 @@ def code_version() -> dict[str, Any]:
 
     try:
         info["git_commit"] = git("rev-parse", "HEAD")
-        info["git_dirty"] = bool(git("status", "--porcelain", "--untracked-files=no"))
+        info["git_dirty"] = bool(git("status", "--porcelain", "--untracked-files=no", "--", "."))
     except (OSError, subprocess.SubprocessError):
         pass
     return info
