@@ -390,6 +390,12 @@ def test_step_values_do_not_depend_on_batching() -> None:
         np.testing.assert_array_equal(large, one_by_one)
         np.testing.assert_array_equal(small, one_by_one[:2])
         np.testing.assert_array_equal(nested, one_by_one)
+    # one state, many actions (the state unbatched inside the vmap)
+    for row in (0, 1):  # headings in range, and out of range
+        first = index(with_agents(states, mixed), row)
+        shared = jax.jit(jax.vmap(world.step, in_axes=(None, 0)))(first, actions).agents
+        want_shared = np.stack([single(first, actions[b]).agents for b in range(count)])
+        np.testing.assert_array_equal(shared, want_shared)
     got = np.asarray(large, np.float64)
     ag, ac = np.asarray(mixed, np.float64), np.asarray(actions, np.float64)
     want = np.stack([literal_step(world, ag[b], ac[b]) for b in range(count)])
