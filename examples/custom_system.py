@@ -143,6 +143,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     args = parser.parse_args(argv)
     system = Drones(n_agents=args.agents)
     assert isinstance(system, mamps.MultiAgentSystem)  # the protocol is all the shield needs
+    # Before trusting the shield with new dynamics, test the assumptions of its guarantee
+    # (stable within safe, a backup that stops within recovery_horizon, ...) on sample
+    # states: at rest, and moving at random speeds up to the limit.
+    keys = jax.random.split(jax.random.key(args.seed), 256)
+    starts = jax.vmap(system.reset)(keys)
+    speeds = jax.random.uniform(keys[0], (256, system.n_agents, 2), minval=-1.0, maxval=1.0)
+    moving = starts.at[..., 2:].set(system.max_speed * speeds)
+    checked = mamps.check_system(system, jnp.concatenate([starts, moving]))
+    print(f"check_system: {checked['agent_states']} agent-states pass")
     results = {}
     for shielded in (False, True):
         r = episodes(system, shielded, args.episodes, args.steps, args.seed)

@@ -9,6 +9,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+
+import mamps
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -29,7 +32,8 @@ def test_custom_system_example_is_shielded_and_unshielded_collides(capsys) -> No
     assert results["MAMPS-shielded"]["unsafe"] == 0.0
     assert results["MAMPS-shielded"]["certified"] == 1.0
     assert 0.0 < results["MAMPS-shielded"]["backup"] < 1.0  # it overrides some, not all
-    assert "0 of 40 robot-episodes unsafe" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "0 of 40 robot-episodes unsafe" in out and "check_system: 2560 agent-states pass" in out
 
 
 def test_custom_system_backup_stops_within_its_horizon() -> None:
@@ -43,3 +47,16 @@ def test_custom_system_backup_stops_within_its_horizon() -> None:
         states = step(states)
     assert bool(jnp.all(states[..., 2:] == 0))
     assert bool(jnp.all(step(states) == states))
+
+
+def test_check_system_catches_a_backup_that_rounds_short_of_rest() -> None:
+    # With dt = 0.05 (not a power of two) braking ends a float32 ulp or so away from v = 0,
+    # so some agents need more steps than recovery_horizon to stop: check_system says so.
+    example = load("custom_system")
+    drones = example.Drones(dt=0.05)
+    v = jnp.linspace(-drones.max_speed, drones.max_speed, 64)
+    moving = jax.vmap(drones.reset)(jax.random.split(jax.random.key(0), 64))
+    moving = moving.at[..., 2].set(v[:, None]).at[..., 3].set(-v[:, None])
+    with pytest.raises(ValueError, match="neither unsafe nor stable after 11 backup states"):
+        mamps.check_system(drones, moving)
+    mamps.check_system(example.Drones(), moving)  # dt = 1/32 stops exactly

@@ -556,7 +556,9 @@ class Line:
 
     n_agents = 3
     action_dim = 1
-    recovery_horizon = 41  # |v| <= 2, dv = 0.05 per step
+    # |v| <= 2, dv = 0.05 per step: 40 steps in exact arithmetic, but 0.05 is not a float32
+    # power of two and braking from 2 lands on 0 only after 41 (check_system found this)
+    recovery_horizon = 42
 
     def step(self, state: jax.Array, actions: jax.Array) -> jax.Array:
         a = jnp.clip(jnp.nan_to_num(actions[:, 0], nan=0.0), -1.0, 1.0)
@@ -606,3 +608,75 @@ def test_any_system_of_the_protocol_is_shielded() -> None:
     assert safe.all() and certified.all()
     assert not free.all()  # the same actions unshielded collide
     assert isinstance(system, shield.MultiAgentSystem)
+
+
+# ----------------------------------------------------------------------------- check_system
+
+
+def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
+    """Crowded, moving car states (from `random_states`), batched as a CarState."""
+    raw = random_states(seed, world.n_agents, world.n_obstacles, count)
+    return jax.vmap(as_state)(
+        *(jnp.asarray(raw[k], jnp.float32) for k in ("agents", "goals", "obstacles"))
+    )
+
+
+@pytest.mark.parametrize("safety", ["swept", "sampled"])
+def test_check_system_passes_the_car_world_and_the_line(safety: str) -> None:
+    world = CarWorld(n_agents=4, n_obstacles=3, safety=safety)
+    states = moving_car_states(world, 3, 256)
+    assert shield.check_system(world, states) == {"states": 256, "agent_states": 1024}
+    resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
+    assert shield.check_system(world, resets)["states"] == 32
+    line = Line()
+    starts = jnp.asarray([[[-1.5, v], [0.0, -v], [1.5, 0.5 * v]] for v in (0.0, 1.0, 2.0, -2.0)])
+    assert shield.check_system(line, starts)["agent_states"] == 12
+
+
+class ShortHorizon(CarWorld):
+    @property
+    def recovery_horizon(self) -> int:
+        return 60  # braking from 3.0 takes 120 steps
+
+
+class StableAnywhere(Line):
+    def stable(self, state: jax.Array) -> jax.Array:
+        return state[:, 1] == 0  # forgets "and safe"
+
+
+class StepAlwaysSafe(Line):
+    def safe_step(self, state: jax.Array, next_state: jax.Array) -> jax.Array:
+        return jnp.ones(self.n_agents, bool)
+
+
+class NeverStops(Line):
+    def backup(self, state: jax.Array) -> jax.Array:
+        return jnp.ones((self.n_agents, 1))  # accelerates: a stopped cart drives off
+
+
+class WrongShape(Line):
+    def backup(self, state: jax.Array) -> jax.Array:
+        return jnp.zeros(self.n_agents)
+
+
+def test_check_system_names_each_broken_assumption() -> None:
+    world = ShortHorizon(n_agents=3, n_obstacles=2)
+    with pytest.raises(ValueError, match=r"neither unsafe nor stable after 60 backup states"):
+        shield.check_system(world, moving_car_states(world, 4, 64))
+    shield.check_system(world, moving_car_states(world, 4, 64), horizon=121)  # long enough
+    overlap = jnp.asarray([[[0.0, 0.0], [0.5, 0.0], [3.0, 0.0]]])  # carts 0 and 1 too close
+    with pytest.raises(ValueError, match=r"stable but not safe: 2 of 3 agent-states"):
+        shield.check_system(StableAnywhere(), overlap)
+    closing = jnp.asarray([[[0.0, 1.0], [1.02, -1.0], [3.0, 0.0]]])
+    with pytest.raises(ValueError, match="safe_step true but the next state unsafe"):
+        shield.check_system(StepAlwaysSafe(), closing)
+    apart = jnp.asarray([[[-3.0, 0.0], [0.0, 0.0], [3.0, 0.0]], [[-3.0, 1.0], [0.0, 1], [3.0, 1]]])
+    with pytest.raises(ValueError, match="all stable, but not after") as err:
+        shield.check_system(NeverStops(), apart)
+    assert "neither unsafe nor stable" in str(err.value)  # both named, with counts
+    with pytest.raises(ValueError, match=r"backup returned float32\[3\]; it must be a float"):
+        shield.check_system(WrongShape(), apart)
+    with pytest.raises(ValueError, match="Line.safe failed on the first of the given states"):
+        shield.check_system(Line(), jnp.zeros(3))  # three scalars, not a batch of states
+    with pytest.raises(ValueError, match="leading axis"):
+        shield.check_system(Line(), {"a": jnp.zeros((2, 3, 2)), "b": jnp.zeros((3, 3, 2))})

@@ -4,7 +4,7 @@ from mamps import render
 from mamps.cars import CarState, CarWorld
 from mamps.interop.pettingzoo import pettingzoo_env
 from mamps.maddpg.policy import load_policy
-from mamps.shield import Shield, ShieldInfo, is_recoverable
+from mamps.shield import Shield, ShieldInfo, check_system, is_recoverable
 from mamps.system import MultiAgentSystem
 
 __all__ = [
@@ -13,6 +13,7 @@ __all__ = [
     "MultiAgentSystem",
     "Shield",
     "ShieldInfo",
+    "check_system",
     "is_recoverable",
     "load_policy",
     "pettingzoo_env",

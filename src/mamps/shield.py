@@ -20,6 +20,7 @@ Departures from the paper where it is silent (see docs/shield.md):
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -77,6 +78,13 @@ def _rollout(
     neither can change later), so the result equals the full-length check over
     x_0 .. x_{horizon-1}.
     """
+    return _backup_rollout(system, state, safe0, stable0, horizon).recoverable
+
+
+def _backup_rollout(
+    system: MultiAgentSystem, state: State, safe0: Array, stable0: Array, horizon: int
+) -> _Rollout:
+    """`_rollout`'s final loop state (agents with safe & ~recoverable were never decided)."""
 
     def cond(r: _Rollout) -> Array:
         return (r.t + 1 < horizon) & jnp.any(r.safe & ~r.recoverable)
@@ -95,7 +103,7 @@ def _rollout(
         recoverable=safe0 & jnp.asarray(stable0, bool),
         t=jnp.asarray(0, jnp.int32),
     )
-    return jax.lax.while_loop(cond, body, start).recoverable
+    return jax.lax.while_loop(cond, body, start)
 
 
 def is_recoverable(system: MultiAgentSystem, state: State, horizon: int | None = None) -> Array:
@@ -351,3 +359,121 @@ def _check_exact(n_agents: int) -> None:
             f"method='exact' checks all 2^N configurations and supports N <= "
             f"{EXACT_MAX_AGENTS}; this system has N={n_agents}. Use method='mamps'."
         )
+
+
+# --------------------------------------------------------------------------- checking a system
+
+
+def check_system(
+    system: MultiAgentSystem, states: State, horizon: int | None = None
+) -> dict[str, int]:
+    """Test the assumptions of Theorem 1 on a batch of sample `states` of `system`.
+
+    The shield's guarantee rests on properties of the system that it cannot see by itself;
+    this function checks them where it can, on the given states (a pytree of states with one
+    leading batch axis, for example `jax.vmap(world.reset)(keys)` plus states in motion):
+
+    - the shapes: `safe`, `stable`, `safe_step` return bool[N], `backup` returns finite
+      (N, action_dim) actions, `step` returns a state of the same structure;
+    - the stable set lies in the safe set: `stable(x) <= safe(x)`;
+    - a safe step ends safe: `safe_step(x, x') <= safe(x')` on the backup's step;
+    - `step_checks`, if defined, equals `(safe_step, safe_step & stable(next))`;
+    - the backup keeps a stable system stable: all stable at x, all stable after its step;
+    - the horizon is long enough: from every state, under the backup, every agent either
+      becomes unsafe or reaches its stable set within `horizon` states (default
+      `system.recovery_horizon`), as Algorithm 2 asks.
+
+    Returns the number of states and agent-states checked; raises ValueError naming every
+    violated property with how often it failed and the first (state, agent) where it did.
+    Passing is evidence, not proof: it covers the states given.
+    """
+    horizon = _horizon(system, horizon)
+    n, dims = system.n_agents, system.action_dim
+    leaves = jax.tree.leaves(states)
+    sizes = {int(np.shape(leaf)[0]) if np.ndim(leaf) else -1 for leaf in leaves}
+    if not leaves or len(sizes) != 1 or -1 in sizes:
+        raise ValueError(
+            "states must be a batch of states: a pytree whose leaves all share one leading "
+            f"axis (got leading sizes {sorted(sizes)}; -1: a scalar leaf)."
+        )
+    count = sizes.pop()
+    first = jax.tree.map(lambda a: a[0], states)
+
+    def shape_of(name: str, fn: Callable[[State], Any]) -> Any:
+        try:
+            return jax.eval_shape(fn, first)
+        except Exception as e:  # a state of the wrong kind, or a broken method
+            raise ValueError(
+                f"{type(system).__name__}.{name} failed on the first of the given states "
+                f"({type(e).__name__}: {e}); states must be a batch (one leading axis) of "
+                "this system's states."
+            ) from e
+
+    wrong = []
+    for name, fn, want in (
+        ("safe", system.safe, f"bool[{n}]"),
+        ("stable", system.stable, f"bool[{n}]"),
+        ("backup", system.backup, f"a float ({n}, {dims}) array"),
+    ):
+        out = shape_of(name, fn)
+        shape, kinds = ((n, dims), "fiu") if name == "backup" else ((n,), "b")
+        if getattr(out, "shape", None) != shape or out.dtype.kind not in kinds:
+            got = f"{out.dtype}{list(out.shape)}" if hasattr(out, "shape") else type(out).__name__
+            wrong.append(f"{name} returned {got}; it must be {want}")
+    if not wrong:
+        next_s = shape_of("step", lambda x: system.step(x, system.backup(x)))
+        same = str(jax.tree.structure(next_s)) == str(jax.tree.structure(first)) and all(
+            a.shape == np.shape(b)
+            for a, b in zip(jax.tree.leaves(next_s), jax.tree.leaves(first), strict=True)
+        )
+        if not same:
+            wrong.append("step returned a state of another structure or shape than its input")
+    if not wrong:
+        step_s = shape_of(
+            "safe_step", lambda x: system.safe_step(x, system.step(x, system.backup(x)))
+        )
+        if step_s.shape != (n,) or step_s.dtype.kind != "b":
+            wrong.append(
+                f"safe_step returned {step_s.dtype}{list(step_s.shape)}; it must be bool[{n}]"
+            )
+    if wrong:
+        raise ValueError(
+            f"{type(system).__name__} does not follow the protocol: " + "; ".join(wrong) + "."
+        )
+
+    def one(x: State) -> dict[str, Array]:
+        safe, stable = system.safe(x), system.stable(x)
+        actions = system.backup(x)
+        nxt = system.step(x, actions)
+        ok = system.safe_step(x, nxt)
+        fused_ok, fused_stable = step_checks(system, x, nxt)
+        end = _backup_rollout(system, x, safe, safe & stable, horizon)
+        all_stable = jnp.all(stable)
+        return {
+            "stable but not safe": stable & ~safe,
+            "safe_step true but the next state unsafe": ok & ~system.safe(nxt),
+            "step_checks differs from (safe_step, safe_step & stable(next))": (fused_ok != ok)
+            | (fused_stable != (ok & system.stable(nxt))),
+            "non-finite backup action": ~jnp.all(jnp.isfinite(actions), axis=-1),
+            "all stable, but not after the backup's step": jnp.broadcast_to(
+                all_stable & ~jnp.all(system.stable(nxt)), (n,)
+            ),
+            f"neither unsafe nor stable after {horizon} backup states (horizon too short, "
+            "or the backup does not reach the stable set)": end.safe & ~end.recoverable,
+        }
+
+    failed = jax.device_get(jax.jit(jax.vmap(one))(states))
+    problems = []
+    for name, bad in failed.items():
+        bad = np.asarray(bad, bool)
+        if bad.any():
+            k, i = np.argwhere(bad)[0]
+            problems.append(
+                f"{name}: {int(bad.sum())} of {bad.size} agent-states (first: state {k}, agent {i})"
+            )
+    if problems:
+        raise ValueError(
+            f"{type(system).__name__} fails the shield's assumptions on the given states:\n- "
+            + "\n- ".join(problems)
+        )
+    return {"states": count, "agent_states": count * n}
