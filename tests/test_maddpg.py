@@ -408,6 +408,19 @@ def test_cli_train_resume_and_refusal(tmp_path):
         main([*args, "--steps", "0", "--force"])
 
 
+def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--agents", "1", "--obstacles", "0", "--out", str(out), "--no-progress"]
+    args += ["--eval-episodes", "2", "--steps", "512"]
+    main([*args, "--collision-weight", "5", "--bonus-radius", "0.1"])
+    world = json.loads((out / "config.json").read_text())["world"]
+    assert (world["collision_weight"], world["bonus_radius"], world["bonus_weight"]) == (5, 0.1, 1)
+    with pytest.raises(ValueError, match="collision_weight: file has 5.0, expected 1.0"):
+        main([*args, "--resume"])  # resuming needs the same world
+    with pytest.raises(ValueError, match="collision_weight=-1.0 is invalid"):
+        main([*args, "--collision-weight", "-1", "--force"])
+
+
 def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypatch):
     from mamps.maddpg import run
 

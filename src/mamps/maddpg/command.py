@@ -22,6 +22,9 @@ def train_command(
     progress: bool = True,
     max_minutes: float | None = None,
     max_cpu_minutes: float | None = None,
+    collision_weight: float | None = None,
+    bonus_weight: float | None = None,
+    bonus_radius: float | None = None,
 ) -> Path:
     """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
 
@@ -39,12 +42,24 @@ def train_command(
         max_minutes: Stop (checkpointed, resumable) after this many minutes of training.
         max_cpu_minutes: Stop (checkpointed, resumable) after this much CPU time (all cores
             together, counted across resumes).
+        collision_weight: The reward's lambda' (penalty per contact), default the world's 1.0.
+        bonus_weight: The reward's lambda (bonus at the goal), default the world's 1.0.
+        bonus_radius: The reward's epsilon (distance that earns the bonus), default 0.15.
     """
     from mamps.maddpg.run import train
 
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
+    reward = {
+        k: v
+        for k, v in (
+            ("collision_weight", collision_weight),
+            ("bonus_weight", bonus_weight),
+            ("bonus_radius", bonus_radius),
+        )
+        if v is not None
+    }
+    world = CarWorld(n_agents=agents, n_obstacles=obstacles, **reward)
     overrides: dict[str, int] = {"seed": seed}
     if steps is not None:
         overrides["total_steps"] = steps
