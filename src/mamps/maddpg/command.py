@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Literal
 
@@ -50,6 +51,7 @@ def train_command(
 
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
+    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
     reward = {
         k: v
         for k, v in (
@@ -59,7 +61,7 @@ def train_command(
         )
         if v is not None
     }
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles, **reward)
+    world = dataclasses.replace(world, **reward)  # validated by CarWorld
     overrides: dict[str, int] = {"seed": seed}
     if steps is not None:
         overrides["total_steps"] = steps
