@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from mamps.cars import CarWorld
 from mamps.maddpg.config import preset as make_preset
@@ -52,7 +52,7 @@ def train_command(
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
     world = CarWorld(n_agents=agents, n_obstacles=obstacles)
-    reward = {
+    reward: dict[str, Any] = {
         k: v
         for k, v in (
             ("collision_weight", collision_weight),
