@@ -419,6 +419,21 @@ def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path):
         main([*args, "--resume"])  # resuming needs the same world
     with pytest.raises(ValueError, match="collision_weight=-1.0 is invalid"):
         main([*args, "--collision-weight", "-1", "--force"])
+    # `mamps evaluate` takes the run folder (its best_policy.eqx) and the run's own world
+    report = tmp_path / "rows.json"
+    evaluate = ["evaluate", "--episodes", "3", "--json", str(report), "--force"]
+    main([*evaluate, "--policy", str(out), "--methods", "none,mamps"])
+    rows = json.loads(report.read_text())["rows"]
+    assert [r["method"] for r in rows] == ["none", "mamps"] and rows[0]["agents"] == 1
+    assert rows[1]["pr_safe"] == 1.0 and rows[0]["policy"] == str(out)
+    main([*evaluate, "--policy", str(out / "policy.eqx")])
+    assert len(json.loads(report.read_text())["rows"]) == 3  # none, naive, mamps
+    with pytest.raises(ValueError, match="--agents 3 contradicts"):
+        main(["evaluate", "--policy", str(out), "--agents", "3", "--episodes", "3"])
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        main(["evaluate", "--policy", str(out / "missing.eqx"), "--episodes", "3"])
+    with pytest.raises(ValueError, match="is unknown"):
+        main(["evaluate", "--policy", "maddpgg", "--episodes", "3"])
 
 
 def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypatch):

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -53,14 +54,43 @@ class StepRecord(eqx.Module):
     certified: Array  # () bool: the shield verified the action leads to a recoverable state
 
 
-def make_policy(name: str, world: CarWorld) -> Policy:
-    """A policy by name: `maddpg` (the shipped checkpoint for this setting) or a scripted one."""
-    if name == "maddpg":
-        from mamps.maddpg import load_policy
+def policy_file(name: str) -> Path | None:
+    """The checkpoint a policy name points to, or None for a named policy.
 
+    A name ending in `.eqx` is a policy (or resumable) checkpoint; a folder is a training run,
+    whose `best_policy.eqx` is used (else its `policy.eqx`).
+    """
+    if name in POLICIES:
+        return None
+    path = Path(name)
+    if path.is_dir():
+        for candidate in ("best_policy.eqx", "policy.eqx"):
+            if (path / candidate).is_file():
+                return path / candidate
+        raise ValueError(f"policy={name!r} is a folder without best_policy.eqx or policy.eqx.")
+    if name.endswith(".eqx"):
+        if not path.is_file():
+            raise ValueError(f"policy={name!r}: no such checkpoint file.")
+        return path
+    raise ValueError(
+        f"policy={name!r} is unknown; choose one of {', '.join(POLICIES)}, or give a "
+        "checkpoint (.eqx) or a training run folder."
+    )
+
+
+def make_policy(name: str, world: CarWorld) -> Policy:
+    """A policy by name, scripted, shipped (`maddpg`) or from a checkpoint.
+
+    `maddpg` is the shipped checkpoint for this setting; a checkpoint path or run folder (see
+    `policy_file`) must have been trained in `world`.
+    """
+    from mamps.maddpg import load_policy, load_policy_file
+
+    path = policy_file(name)
+    if path is not None:
+        return observation_policy(world, load_policy_file(path, world))
+    if name == "maddpg":
         return observation_policy(world, load_policy(world.n_agents, world.n_obstacles))
-    if name not in SCRIPTED:
-        raise ValueError(f"policy={name!r} is unknown; choose one of {', '.join(POLICIES)}.")
     return SCRIPTED[name](world)
 
 

@@ -161,8 +161,8 @@ def _refuse_existing(paths: Sequence[Path | None], force: bool) -> None:
 
 
 def evaluate_command(
-    agents: int = 3,
-    obstacles: int = 3,
+    agents: int | None = None,
+    obstacles: int | None = None,
     policy: str = "maddpg",
     methods: str = "none,naive,mamps",
     episodes: int = 500,
@@ -176,9 +176,10 @@ def evaluate_command(
     """Evaluate a policy under shields on paired episodes and print the metrics table.
 
     Args:
-        agents: Number of agents N.
-        obstacles: Number of obstacles M.
-        policy: maddpg (shipped checkpoint), random, adversarial, nan or goal.
+        agents: Number of agents N (default 3, or the checkpoint's).
+        obstacles: Number of obstacles M (default 3, or the checkpoint's).
+        policy: maddpg (shipped checkpoint), random, adversarial, nan, goal, or a checkpoint
+            (.eqx) or training run folder (its best_policy.eqx), evaluated in its own world.
         methods: Comma-separated shield methods: none, naive, mamps, exact.
         episodes: Number of paired episodes (the same start states for every method).
         seed: Seed of the start states and of the policy's randomness.
@@ -191,7 +192,7 @@ def evaluate_command(
     names = parse_methods(methods)
     traj_paths = _trajectory_paths(save_trajectories, names)
     _refuse_existing([json, csv, *traj_paths.values()], force)
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
+    world = _evaluation_world(policy, agents, obstacles)
     summary, per_episode, runs = evaluate_setting(world, policy, names, episodes, seed, horizon)
     print(markdown_table(summary), end="")
     if json is not None:
@@ -201,6 +202,25 @@ def evaluate_command(
     for method, path in traj_paths.items():
         write_trajectories(path, world, runs[method], method, policy)
     return summary
+
+
+def _evaluation_world(policy: str, agents: int | None, obstacles: int | None) -> CarWorld:
+    """The default world for a named policy; a checkpoint's own world for a file."""
+    from mamps.evaluate import policy_file
+    from mamps.maddpg.checkpoint import read_header
+
+    path = policy_file(policy)
+    if path is None:
+        return CarWorld(n_agents=3 if agents is None else agents,
+                        n_obstacles=3 if obstacles is None else obstacles)  # fmt: skip
+    world = read_header(path)[0].world_config()
+    for flag, given, have in (
+        ("--agents", agents, world.n_agents),
+        ("--obstacles", obstacles, world.n_obstacles),
+    ):
+        if given is not None and given != have:
+            raise ValueError(f"{flag} {given} contradicts {path}, trained with {have}.")
+    return world
 
 
 def _trajectory_paths(path: Path | None, methods: Sequence[str]) -> dict[str, Path]:
