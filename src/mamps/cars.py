@@ -332,8 +332,8 @@ class CarWorld:
         `lax.cond` over the whole batch skips XLA's sin and cos when every heading is in range
         (always, in practice: a car turning as hard as it can takes over 10,000 steps to wind
         up 8192 rad), and XLA fuses the step into one polynomial kernel. That made a batch-1024
-        step about 2.3x faster (benchmarks/world_step.py, session 3). Autodiff sees the plain formula with
-        jnp.sin and jnp.cos.
+        step about 2.3x faster (benchmarks/world_step.py, session 3). Autodiff sees the plain
+        formula with jnp.sin and jnp.cos.
         """
 
         @jax.custom_batching.custom_vmap
