@@ -422,7 +422,8 @@ def check_system(
             wrong.append(f"{name} returned {got}; it must be {want}")
     if not wrong:
         next_s = shape_of("step", lambda x: system.step(x, system.backup(x)))
-        same = str(jax.tree.structure(next_s)) == str(jax.tree.structure(first)) and all(
+        structure: Any = jax.tree.structure(next_s)  # (PyTreeDef's == is untyped)
+        same = structure == jax.tree.structure(first) and all(
             a.shape == np.shape(b)
             for a, b in zip(jax.tree.leaves(next_s), jax.tree.leaves(first), strict=True)
         )

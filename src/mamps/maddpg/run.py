@@ -136,15 +136,12 @@ def _write_config(path: Path, world: CarWorld, cfg: TrainConfig, resume: bool) -
     config: dict[str, Any] = {"world": dataclasses.asdict(world), "train": cfg.to_json()}
     code = code_version()
     old = json.loads(path.read_text()) if resume and path.is_file() else {}
-    if "code" in old:
-        config["code"] = old["code"]
-        later = [c for c in old.get("resumed_with", []) if c != old["code"]]
-        if code != old["code"] and code not in later:
-            later.append(code)
-        if later:
-            config["resumed_with"] = later
-    else:
-        config["code"] = code
+    config["code"] = old.get("code", code)
+    later = old.get("resumed_with", [])
+    if code != config["code"] and code not in later:
+        later = [*later, code]
+    if later:
+        config["resumed_with"] = later
     path.write_text(json.dumps(config, indent=2) + "\n")
 
 
