@@ -22,6 +22,8 @@ from jax import Array
 F32 = jnp.float32
 PLACEMENT_TRIES = 256
 """Rejection-sampling tries per placed object in `reset` (each succeeds with p >= 1/2)."""
+BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve")
+"""The car world's backup policies by name (see `CarWorld.backup_policy`)."""
 PLACEMENT_DENSITY = 0.5
 """Largest fraction of the arena that the exclusion discs may cover (checked in the config)."""
 
@@ -96,6 +98,13 @@ class CarWorld:
     observation_frame: Literal["body", "world"] = "body"
     """Frame of the relative vectors in `observe`: "body" (the car's own: ahead, left) or
     "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
+    backup_policy: Literal["brake", "swerve"] = "swerve"
+    """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
+    "swerve" brakes as hard while steering fully away from the nearest robot or obstacle
+    ahead, so a car stops turned away from what it was about to hit instead of facing it
+    (a car that cannot reverse and stops facing an obstacle can never move again). Both
+    brake at max_accel, so both stop within `recovery_horizon`, and both keep a car at rest
+    at rest. The default is "swerve" (measured in docs/shield.md); "brake" is the paper's."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -140,6 +149,12 @@ class CarWorld:
             "an integer >= 1",
         )
         _check(self.safety in ("swept", "sampled"), "safety", self.safety, '"swept" or "sampled"')
+        _check(
+            self.backup_policy in BACKUP_POLICIES,
+            "backup_policy",
+            self.backup_policy,
+            " or ".join(f'"{b}"' for b in BACKUP_POLICIES),
+        )
         _check(
             self.observation_frame in ("body", "world"),
             "observation_frame",
@@ -384,8 +399,35 @@ class CarWorld:
         return jnp.asarray([-self.max_accel, 0.0], F32)
 
     def backup(self, state: CarState) -> Array:
-        """The paper's recovery policy: full braking, zero steering (a stopped car stays put)."""
-        return jnp.broadcast_to(self._brake(), (self.n_agents, 2))
+        """The backup policy's actions (N, 2), a function of the state alone.
+
+        "brake" (the paper's): full braking, zero steering. "swerve": full braking, with the
+        steering at its limit away from the nearest robot or obstacle centre ahead of the car
+        (forward component > 0 in its own frame; turning left when it lies dead ahead), and
+        straight when nothing is ahead. The speed falls by max_accel dt every step either
+        way, and a car at rest neither moves nor turns, so stable agents stay stable.
+        """
+        brake = jnp.broadcast_to(self._brake(), (self.n_agents, 2))
+        if self.backup_policy == "brake":
+            return brake
+        return brake.at[:, 1].set(self._swerve_steer(state))
+
+    def _swerve_steer(self, state: CarState) -> Array:
+        """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer."""
+        _, mask = self._clearances()
+        p, th = state.positions, state.headings
+        dx, dy = _pairwise(jnp.concatenate([p, state.obstacles]), p)  # (N + M, N): j - i
+        dx, dy = dx.T, dy.T  # (N, N + M): object j relative to car i, world frame
+        sin, cos = (a[:, None] for a in _sincos(th))
+        ahead = cos * dx + sin * dy
+        left = -sin * dx + cos * dy
+        candidate = mask & (ahead > 0)
+        dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
+        nearest = jnp.argmin(dist_sq, axis=1)
+        any_ahead = jnp.any(candidate, axis=1)
+        side = jnp.take_along_axis(left, nearest[:, None], axis=1)[:, 0]
+        away = jnp.where(side > 0, -F32(self.max_steer), F32(self.max_steer))
+        return jnp.where(any_ahead, away, F32(0))
 
     # ----------------------------------------------------------------------------- safety
 

@@ -3,29 +3,22 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mamps.cars import CarState, CarWorld
-from mamps.evaluate import (
-    LATENCY_SAMPLES,
-    METHODS,
-    Episode,
-    decision_latency,
-    episode_keys,
-    episode_rows,
-    make_policy,
-    make_shield,
-    run_episodes,
-    summarize,
-)
+from mamps.episode import Episode, episode_keys, run_episodes
+from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
+from mamps.named import make_policy, make_shield
+from mamps.shield import METHODS
 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 """The paper's settings: (agents, obstacles)."""
@@ -73,12 +66,29 @@ def evaluate_setting(
             "obstacles": world.n_obstacles,
             "policy": policy_name,
             "method": method,
+            "backup": world.backup_policy,
+            "trained_shield": _trained_shield(policy_name, world),
             "seed": seed,
         }
         summary.append({**head, **stats, "latency_us_median": lat[0], "latency_us_p99": lat[1]})
         per_episode.extend({**head, **row} for row in rows)
         runs[method] = run
     return summary, per_episode, runs
+
+
+def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
+    """The shield a MADDPG policy was trained under ("none", "mamps", ...); None if scripted."""
+    from mamps.maddpg.checkpoint import read_header
+    from mamps.maddpg.policy import shipped_policy_path
+    from mamps.named import policy_file
+
+    path = policy_file(policy_name)
+    if path is None and policy_name in ("maddpg", "maddpg-shielded"):
+        shielded = policy_name == "maddpg-shielded"
+        path = shipped_policy_path(world.n_agents, world.n_obstacles, shielded)
+    if path is None:
+        return None
+    return str(read_header(path)[0].train_config().shield)
 
 
 def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[float, float]:
@@ -172,6 +182,7 @@ def evaluate_command(
     csv: Path | None = None,
     save_trajectories: Path | None = None,
     force: bool = False,
+    backup: Literal["brake", "swerve"] | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate a policy under shields on paired episodes and print the metrics table.
 
@@ -188,11 +199,15 @@ def evaluate_command(
         csv: Write the per-episode rows here.
         save_trajectories: Write the episodes here (.npz; suffixed by method when several).
         force: Overwrite existing output files.
+        backup: The shields' backup policy, "swerve" or "brake" (the paper's); default the
+            policy's own world's (a checkpoint's, or the library default "swerve").
     """
     names = parse_methods(methods)
     traj_paths = _trajectory_paths(save_trajectories, names)
     _refuse_existing([json, csv, *traj_paths.values()], force)
     world = _evaluation_world(policy, agents, obstacles)
+    if backup is not None:
+        world = dataclasses.replace(world, backup_policy=backup)
     summary, per_episode, runs = evaluate_setting(world, policy, names, episodes, seed, horizon)
     print(markdown_table(summary), end="")
     if json is not None:
@@ -205,14 +220,22 @@ def evaluate_command(
 
 
 def _evaluation_world(policy: str, agents: int | None, obstacles: int | None) -> CarWorld:
-    """The default world for a named policy; a checkpoint's own world for a file."""
-    from mamps.evaluate import policy_file
+    """The default world for a named policy; a checkpoint's own world for a file.
+
+    `maddpg-shielded` runs in the world its shipped checkpoint was trained in (its backup).
+    """
     from mamps.maddpg.checkpoint import read_header
+    from mamps.named import policy_file
 
     path = policy_file(policy)
     if path is None:
-        return CarWorld(n_agents=3 if agents is None else agents,
-                        n_obstacles=3 if obstacles is None else obstacles)  # fmt: skip
+        n = 3 if agents is None else agents
+        m = 3 if obstacles is None else obstacles
+        if policy == "maddpg-shielded":
+            from mamps.maddpg.policy import shipped_world
+
+            return shipped_world(n, m, shielded=True)
+        return CarWorld(n_agents=n, n_obstacles=m)
     world = read_header(path)[0].world_config()
     for flag, given, have in (
         ("--agents", agents, world.n_agents),

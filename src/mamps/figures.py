@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mamps.cars import CarState, CarWorld  # noqa: E402
-from mamps.evaluate import Episode  # noqa: E402
+from mamps.episode import Episode  # noqa: E402
 
 METHOD_LABELS = {
     "none": "MADDPG",

@@ -133,9 +133,22 @@ def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[s
     ]
 
 
+SHIELD_ONLY_FIELDS = ("backup_policy",)
+"""World fields that only the shield reads: a policy runs in a world that differs in them."""
+
+
 def check_world(path: Path, header: Header, world: CarWorld) -> None:
-    """Raise if the checkpoint was trained on a different world configuration."""
-    diff = differences("world", header.world, dataclasses.asdict(world))
+    """Raise if the checkpoint was trained on a different world configuration.
+
+    Fields that only the shield reads (`SHIELD_ONLY_FIELDS`: the backup) may differ: any
+    policy can be shielded with any backup. Fields a file predates count as their defaults.
+    """
+    have = dataclasses.asdict(header.world_config())
+    want = dataclasses.asdict(world)
+    for name in SHIELD_ONLY_FIELDS:
+        have.pop(name, None)
+        want.pop(name, None)
+    diff = differences("world", have, want)
     if diff:
         raise ValueError(f"checkpoint {path} is for a different setting: " + "; ".join(diff))
 

@@ -26,6 +26,10 @@ def train_command(
     collision_weight: float | None = None,
     bonus_weight: float | None = None,
     bonus_radius: float | None = None,
+    backup: Literal["brake", "swerve"] = "swerve",
+    shield: Literal["none", "naive", "mamps"] = "none",
+    learn_from: Literal["executed", "proposed"] = "executed",
+    intervention_weight: float = 0.0,
 ) -> Path:
     """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
 
@@ -46,12 +50,19 @@ def train_command(
         collision_weight: The reward's lambda' (penalty per contact), default the world's 1.0.
         bonus_weight: The reward's lambda (bonus at the goal), default the world's 1.0.
         bonus_radius: The reward's epsilon (distance that earns the bonus), default 0.15.
+        backup: The world's backup policy: "swerve" (brake while steering away from the
+            nearest object ahead) or "brake" (the paper's, straight).
+        shield: Train under a shield: "none" (the paper's recipe), "naive" or "mamps".
+            Collection and the held-out evaluations (and so best_policy.eqx) run under it.
+        learn_from: With a shield, the action stored for learning: "executed" or "proposed".
+        intervention_weight: With a shield, reward penalty per agent-step whose proposal was
+            replaced by the backup.
     """
     from mamps.maddpg.run import train
 
     if steps is not None and (not isinstance(steps, int) or steps < 1):
         raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles)
+    world = CarWorld(n_agents=agents, n_obstacles=obstacles, backup_policy=backup)
     reward: dict[str, Any] = {
         k: v
         for k, v in (
@@ -62,7 +73,12 @@ def train_command(
         if v is not None
     }
     world = dataclasses.replace(world, **reward)  # validated by CarWorld
-    overrides: dict[str, int] = {"seed": seed}
+    overrides: dict[str, Any] = {
+        "seed": seed,
+        "shield": shield,
+        "learn_from": learn_from,
+        "intervention_weight": intervention_weight,
+    }
     if steps is not None:
         overrides["total_steps"] = steps
     if eval_episodes is not None:

@@ -8,6 +8,10 @@ from typing import Any, Literal
 
 PresetName = Literal["default", "paper"]
 PRESETS: tuple[str, ...] = ("default", "paper")
+TRAIN_SHIELDS: tuple[str, ...] = ("none", "naive", "mamps")
+"""Shields a run can train under ("none": no shield, no checks)."""
+LEARN_FROM: tuple[str, ...] = ("executed", "proposed")
+"""Which action a shielded transition stores."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +61,16 @@ class TrainConfig:
     """Environment steps between resumable checkpoints."""
     seed: int = 0
     """Seed of the networks, the exploration and the training worlds."""
+    shield: str = "none"
+    """Shield on the collected steps and the held-out evaluations: "none" (the paper's
+    unshielded training), "naive" or "mamps" (with the world's backup). With a shield every
+    collected step executes the shielded actions."""
+    learn_from: str = "executed"
+    """With a shield, the action a transition stores: "executed" (the shielded action the
+    world took) or "proposed" (the exploration action before the shield)."""
+    intervention_weight: float = 0.0
+    """With a shield, subtracted from an agent's reward on each step its proposal was
+    replaced by the backup."""
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
@@ -83,6 +97,25 @@ class TrainConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} is invalid: it must be a finite number > 0.")
+        if self.shield not in TRAIN_SHIELDS:
+            raise ValueError(
+                f"shield={self.shield!r} is invalid: choose one of {', '.join(TRAIN_SHIELDS)}."
+            )
+        if self.learn_from not in LEARN_FROM:
+            raise ValueError(
+                f"learn_from={self.learn_from!r} is invalid: choose one of {', '.join(LEARN_FROM)}."
+            )
+        if not (math.isfinite(self.intervention_weight) and self.intervention_weight >= 0):
+            raise ValueError(
+                f"intervention_weight={self.intervention_weight!r} must be a finite number >= 0."
+            )
+        if self.shield == "none" and (
+            self.learn_from != "executed" or self.intervention_weight != 0
+        ):
+            raise ValueError(
+                "learn_from and intervention_weight only apply when training under a shield; "
+                "pass shield='naive' or 'mamps' (--shield), or leave them at their defaults."
+            )
         if not 0 <= self.noise_std < math.inf:
             raise ValueError(f"noise_std={self.noise_std!r} must be a finite number >= 0.")
         if not 0 <= self.gamma < 1:

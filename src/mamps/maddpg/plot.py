@@ -18,7 +18,11 @@ def read_metrics(path: Path) -> dict[str, list[float]]:
 
 
 def plot_curves(
-    runs: Sequence[tuple[str, Path]], out: Path, title: str = "", x: str = "env_steps"
+    runs: Sequence[tuple[str, Path]],
+    out: Path,
+    title: str = "",
+    x: str = "env_steps",
+    evaluated: str = "no shield",
 ) -> Path:
     """Training return and held-out Pr(goal)/Pr(safe) of one or more runs on shared axes.
 
@@ -27,6 +31,7 @@ def plot_curves(
         out: PNG path to write.
         title: Figure title.
         x: Column for the horizontal axis ("env_steps", "updates", "wall_s" or "cpu_s").
+        evaluated: How the held-out episodes ran, for the panel title ("no shield", ...).
     """
     import matplotlib
 
@@ -45,8 +50,9 @@ def plot_curves(
         for col, style, name in (
             ("eval_pr_goal", "-", "Pr(goal)"),
             ("eval_pr_safe", "--", "Pr(safe)"),
+            ("eval_intervention", ":", "intervention rate"),
         ):
-            pts = [(a, b) for a, b in zip(m[x], m[col], strict=True) if math.isfinite(b)]
+            pts = [(a, b) for a, b in zip(m[x], m.get(col, []), strict=False) if math.isfinite(b)]
             if pts:
                 ax_pr.plot(
                     *zip(*pts, strict=True),
@@ -68,7 +74,7 @@ def plot_curves(
         xlabel=xlabel,
         ylabel="probability",
         ylim=(-0.02, 1.02),
-        title="held-out episodes, no shield",
+        title=f"held-out episodes, {evaluated}",
     )
     for ax in (ax_ret, ax_pr):
         ax.grid(alpha=0.3)
@@ -83,6 +89,6 @@ def plot_curves(
     return out
 
 
-def plot_curve(metrics: Path, out: Path, title: str = "") -> Path:
+def plot_curve(metrics: Path, out: Path, title: str = "", evaluated: str = "no shield") -> Path:
     """The training curve of a single run (like the paper's Fig. 3)."""
-    return plot_curves([("", metrics)], out, title=title)
+    return plot_curves([("", metrics)], out, title=title, evaluated=evaluated)

@@ -61,23 +61,41 @@ def load_policy_file(path: Path, world: CarWorld | None = None) -> Policy:
     return policy_from_actors(actors, file_world)
 
 
-def shipped_policy_path(n_agents: int, n_obstacles: int) -> Path:
-    """Where the shipped checkpoint of a setting lives inside the package."""
-    root = resources.files("mamps") / "policies" / setting_name(n_agents, n_obstacles)
+def shipped_policy_path(n_agents: int, n_obstacles: int, shielded: bool = False) -> Path:
+    """Where the shipped checkpoint of a setting lives inside the package.
+
+    `shielded=True`: the policy trained under the MAMPS shield (folder "3a3o_shielded").
+    """
+    name = setting_name(n_agents, n_obstacles) + ("_shielded" if shielded else "")
+    root = resources.files("mamps") / "policies" / name
     return Path(str(root)) / POLICY_FILE
 
 
-def load_policy(n_agents: int, n_obstacles: int) -> Policy:
+def shipped_world(n_agents: int, n_obstacles: int, shielded: bool = False) -> CarWorld:
+    """The world a shipped policy was trained in (its checkpoint's, backup included)."""
+    path = _shipped(n_agents, n_obstacles, shielded)
+    return ckpt.read_header(path)[0].world_config()
+
+
+def load_policy(n_agents: int, n_obstacles: int, shielded: bool = False) -> Policy:
     """The shipped MADDPG policy for N agents and M obstacles in the default CarWorld.
 
-    Returns a pure, jit-able function `observations (N, obs_dim) -> actions (N, 2)`.
+    `shielded=False`: trained without a shield (the paper's recipe); `shielded=True`: trained
+    under the MAMPS shield (see docs/training). Returns a pure, jit-able function
+    `observations (N, obs_dim) -> actions (N, 2)`.
     """
-    path = shipped_policy_path(n_agents, n_obstacles)
+    path = _shipped(n_agents, n_obstacles, shielded)
+    return load_policy_file(path, CarWorld(n_agents=n_agents, n_obstacles=n_obstacles))
+
+
+def _shipped(n_agents: int, n_obstacles: int, shielded: bool) -> Path:
+    path = shipped_policy_path(n_agents, n_obstacles, shielded)
     if not path.is_file():
+        kind = "shield-trained policy" if shielded else "policy"
         raise ValueError(
-            f"no shipped policy for {n_agents} agents and {n_obstacles} obstacles "
+            f"no shipped {kind} for {n_agents} agents and {n_obstacles} obstacles "
             f"({path} is missing); shipped settings: 3a3o, 3a4o, 4a3o, 4a4o. Train "
             f"one with `mamps train --agents {n_agents} --obstacles {n_obstacles} "
             f"--out runs/NAME` and use load_policy_file."
         )
-    return load_policy_file(path, CarWorld(n_agents=n_agents, n_obstacles=n_obstacles))
+    return path

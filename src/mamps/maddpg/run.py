@@ -32,7 +32,7 @@ from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
 from mamps.maddpg.policy import policy_from_actors, save_policy
-from mamps.maddpg.train import TrainState, init_state, make_iteration
+from mamps.maddpg.train import TrainState, init_state, make_iteration, training_shield
 
 COLUMNS = (
     "env_steps",
@@ -48,6 +48,8 @@ COLUMNS = (
     "eval_pr_goal",
     "eval_pr_safe",
     "eval_return",
+    "eval_intervention",
+    "eval_pr_stuck",
 )
 CHECKPOINT, POLICY, BEST, CONFIG, METRICS, CURVE = (
     "checkpoint.eqx",
@@ -62,13 +64,17 @@ LOG_EVERY = 10_000
 """Environment steps between rows of training metrics."""
 
 
-def make_evaluator(world: CarWorld) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
-    """A jitted `(actors, keys) -> EvalResult` over held-out episodes."""
+def make_evaluator(world: CarWorld, cfg: TrainConfig) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
+    """A jitted `(actors, keys) -> EvalResult` over held-out episodes, under the run's shield.
+
+    A run trained under a shield is evaluated (and its best policy chosen) under that shield.
+    """
+    shield = training_shield(world, cfg)
 
     @eqx.filter_jit
     def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
         policy = policy_from_actors(actors, world)
-        return jax.vmap(lambda k: rollout_outcomes(world, policy, k))(keys)
+        return jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield))(keys)
 
     return evaluate
 
@@ -161,7 +167,7 @@ def load_train_state(path: Path, world: CarWorld, cfg: TrainConfig) -> TrainStat
     if header.kind != "train":
         raise ValueError(f"checkpoint {path} holds a {header.kind}, not a resumable state.")
     ckpt.check_world(path, header, world)
-    diff = ckpt.differences("train", header.train, cfg.to_json())
+    diff = ckpt.differences("train", header.train_config().to_json(), cfg.to_json())
     diff = [d for d in diff if not d.startswith("train.total_steps")]
     if diff:
         raise ValueError(
@@ -269,7 +275,7 @@ def train(
     state = load_train_state(out / CHECKPOINT, world, cfg) if resume else init_state(world, cfg)
     _write_config(out / CONFIG, world, cfg, resume)
     log = _Log(out, keep_until=int(state.env_steps) if resume else None)
-    iteration, evaluate = make_iteration(world, cfg), make_evaluator(world)
+    iteration, evaluate = make_iteration(world, cfg), make_evaluator(world, cfg)
     keys = eval_keys(cfg.seed, cfg.eval_episodes)
     steps = int(state.env_steps)
     next_log, next_eval, next_ckpt = (
@@ -318,6 +324,8 @@ def train(
                         eval_pr_goal=result.pr_goal,
                         eval_pr_safe=result.pr_safe,
                         eval_return=result.mean_return,
+                        eval_intervention=result.intervention_rate,
+                        eval_pr_stuck=result.pr_stuck,
                     )
                     postfix.update(goal=f"{result.pr_goal:.2f}", safe=f"{result.pr_safe:.2f}")
                     if float(result.pr_goal) > log.best:
@@ -341,10 +349,13 @@ def train(
     save_policy(out / POLICY, state.nets.actors, _header(world, cfg, state, "policy"))
     from mamps.maddpg.plot import plot_curve
 
+    under = "no shield" if cfg.shield == "none" else f"{cfg.shield} ({world.backup_policy})"
     plot_curve(
         out / METRICS,
         out / CURVE,
-        title=f"MADDPG ({cfg.preset}), {world.n_agents} agents, {world.n_obstacles} obstacles",
+        title=f"MADDPG ({cfg.preset}), {world.n_agents} agents, {world.n_obstacles} obstacles, "
+        f"trained under {under}",
+        evaluated=under,
     )
     return state
 

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -18,6 +19,7 @@ import optax
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
+from mamps.episode import auto_reset, shielded_step
 from mamps.maddpg import buffer as rb
 from mamps.maddpg.buffer import ReplayBuffer, Transitions
 from mamps.maddpg.config import TrainConfig
@@ -112,25 +114,39 @@ class _Collect(eqx.Module):
     reached_sum: Array
 
 
+def training_shield(world: CarWorld, cfg: TrainConfig) -> Any:
+    """The shield a run collects and evaluates under (None for `shield="none"`)."""
+    if cfg.shield == "none":
+        return None
+    from mamps.shield import Shield
+
+    return Shield(world, method=cfg.shield)
+
+
 def _collect(
     state: TrainState, world: CarWorld, cfg: TrainConfig, key: Array
 ) -> tuple[_Collect, Transitions]:
-    """Step every world `rollout_steps` times; returns the carry and (K*B) transitions."""
+    """Step every world `rollout_steps` times; returns the carry and (K*B) transitions.
+
+    Each step goes through `shielded_step`: under a shield the world executes the shielded
+    actions, and the transition stores the executed or the proposed action (`learn_from`),
+    with `intervention_weight` charged for each replaced proposal.
+    """
     random_phase = state.env_steps < cfg.warmup_steps
+    shield = training_shield(world, cfg)
 
     def one_world(s: CarState, k: Array) -> tuple[CarState, Transitions, Array, Array]:
         k_act, k_reset = jax.random.split(k)
         obs = world.observe(s)
-        actions = explore(state.nets, world, cfg, obs, k_act, random_phase)
-        nxt = world.step(s, actions)
-        trans = Transitions(
-            obs=obs,
-            actions=actions,
-            rewards=world.reward(s, actions, nxt),
-            next_obs=world.observe(nxt),
-        )
-        done = world.truncated(nxt)
-        after = jax.tree.map(lambda a, b: jnp.where(done, a, b), world.reset(k_reset), nxt)
+        proposed = explore(state.nets, world, cfg, obs, k_act, random_phase)
+        nxt, info = shielded_step(world, shield, s, proposed)
+        rewards = world.reward(s, info.actions, nxt)
+        stored = info.actions
+        if shield is not None:
+            rewards = rewards - cfg.intervention_weight * (~info.use_learned)
+            stored = proposed if cfg.learn_from == "proposed" else info.actions
+        trans = Transitions(obs=obs, actions=stored, rewards=rewards, next_obs=world.observe(nxt))
+        after, done = auto_reset(world, nxt, k_reset)
         return after, trans, world.reached(nxt), done
 
     def body(c: _Collect, k: Array) -> tuple[_Collect, Transitions]:

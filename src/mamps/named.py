@@ -1,0 +1,70 @@
+"""Policies and shields by name: the lookup of the command line and the experiments.
+
+Above both the evaluation and the trainer (it loads the trainer's checkpoints), below the
+commands.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from mamps.baselines import SCRIPTED, Policy, observation_policy
+from mamps.cars import CarWorld
+from mamps.shield import METHODS
+
+POLICIES: tuple[str, ...] = ("maddpg", "maddpg-shielded", "random", "adversarial", "nan", "goal")
+"""Policy names: the shipped MADDPG policies (trained without / with the shield) and the
+scripted ones of `mamps.baselines`."""
+
+
+def policy_file(name: str) -> Path | None:
+    """The checkpoint a policy name points to, or None for a named policy.
+
+    A name ending in `.eqx` is a policy (or resumable) checkpoint; a folder is a training run,
+    whose `best_policy.eqx` is used (else its `policy.eqx`).
+    """
+    if name in POLICIES:
+        return None
+    path = Path(name)
+    if path.is_dir():
+        for candidate in ("best_policy.eqx", "policy.eqx"):
+            if (path / candidate).is_file():
+                return path / candidate
+        raise ValueError(f"policy={name!r} is a folder without best_policy.eqx or policy.eqx.")
+    if name.endswith(".eqx"):
+        if not path.is_file():
+            raise ValueError(f"policy={name!r}: no such checkpoint file.")
+        return path
+    raise ValueError(
+        f"policy={name!r} is unknown; choose one of {', '.join(POLICIES)}, or give a "
+        "checkpoint (.eqx) or a training run folder."
+    )
+
+
+def make_policy(name: str, world: CarWorld) -> Policy:
+    """A policy by name, scripted, shipped (`maddpg`) or from a checkpoint.
+
+    `maddpg` is the shipped checkpoint for this setting (`maddpg-shielded`: the one trained
+    under the shield); a checkpoint path or run folder (see
+    `policy_file`) must have been trained in `world`.
+    """
+    from mamps.maddpg import load_policy, load_policy_file
+
+    path = policy_file(name)
+    if path is not None:
+        return observation_policy(world, load_policy_file(path, world))
+    if name in ("maddpg", "maddpg-shielded"):
+        shielded = name == "maddpg-shielded"
+        policy = load_policy(world.n_agents, world.n_obstacles, shielded=shielded)
+        return observation_policy(world, policy)
+    return SCRIPTED[name](world)
+
+
+def make_shield(world: CarWorld, method: str, horizon: int | None = None) -> Any:
+    """The shield for a method name (validated)."""
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is unknown; choose from {', '.join(METHODS)}.")
+    from mamps.shield import Shield
+
+    return Shield(world, method=method, horizon=horizon)
