@@ -5,7 +5,9 @@ the benchmark compare the JAX shield with it decision for decision.
 
 - The car world (Section II, Appendix): Euler kinematic bicycle in float32, actions clipped,
   a non-finite action executed as the brake; safety with a margin, either at the samples or
-  swept along each straight Euler segment (closed-form closest approach).
+  swept along each straight Euler segment (closed-form closest approach). The backup is the
+  paper's (full braking, straight) or, with `backup_policy="swerve"`, our extension: full
+  braking while steering fully away from the nearest robot or obstacle ahead.
 - `is_recoverable`: Algorithm 2 line by line, with a leading batch axis so that many checks
   run at once. The safety test of step t is step safety (the segment from the previous state;
   for t = 0 the segment from the shield's current state), which is the paper's check at the
@@ -45,6 +47,7 @@ class Cars:
     robot_radius: float = 0.1
     obstacle_radius: float = 0.1
     margin: float = 0.02
+    backup_policy: str = "brake"
 
     # ---------------------------------------------------------------- dynamics f
 
@@ -65,10 +68,34 @@ class Cars:
         out[..., 3] = th + (v / F32(self.wheelbase)) * np.tan(steer) * dt
         return out
 
-    def backup(self, agents: np.ndarray) -> np.ndarray:
-        """pi_backup: full braking, straight (it keeps a car at rest at rest)."""
+    def backup(self, agents: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
+        """pi_backup (..., N, 2): full braking, straight ("brake") or swerving ("swerve").
+
+        The swerve steers at -max_steer if the nearest robot or obstacle centre with a positive
+        forward component in the car's frame (x ahead, y left) lies to its left, at +max_steer
+        if it lies to its right or dead ahead, and straight if nothing is ahead. Both keep a
+        car at rest at rest. `obstacles` (..., M, 2) is needed for the swerve only.
+        """
         shape = agents.shape[:-1] + (2,)
-        return np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
+        brake = np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
+        if self.backup_policy == "brake":
+            return brake
+        assert self.backup_policy == "swerve" and obstacles is not None
+        p, th = agents[..., :2], agents[..., 3]
+        n = p.shape[-2]
+        others = np.concatenate([p, obstacles], axis=-2)  # (..., N + M, 2)
+        rel = others[..., None, :, :] - p[..., :, None, :]  # (..., N, N + M, 2): j - i
+        cos, sin = np.cos(th)[..., None], np.sin(th)[..., None]
+        ahead = cos * rel[..., 0] + sin * rel[..., 1]
+        left = -sin * rel[..., 0] + cos * rel[..., 1]
+        itself = np.eye(n, others.shape[-2], dtype=bool)
+        candidate = (ahead > 0) & ~itself
+        d_sq = np.where(candidate, _sq(rel), np.inf)
+        nearest = np.argmin(d_sq, axis=-1)[..., None]
+        side = np.take_along_axis(left, nearest, axis=-1)[..., 0]
+        away = np.where(side > 0, F32(-self.max_steer), F32(self.max_steer))
+        steer = np.where(candidate.any(axis=-1), away, F32(0))
+        return np.stack([brake[..., 0], steer.astype(F32)], axis=-1)
 
     # ---------------------------------------------------------------- sets
 
@@ -139,7 +166,7 @@ def is_recoverable(
     for _t in range(horizon):
         eta_safe = eta_safe & world.safe_step(prev, x, obstacles)
         eta_rec = eta_rec | (eta_safe & world.stable(x, obstacles))
-        prev, x = x, world.step(x, world.backup(x))
+        prev, x = x, world.step(x, world.backup(x, obstacles))
     return eta_rec
 
 
@@ -149,35 +176,45 @@ Request = list[tuple[np.ndarray, np.ndarray]]  # (current agents, next agents) p
 Decision = Generator[Request, list[np.ndarray], Any]
 
 
-def _pi_b(world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool]) -> np.ndarray:
-    """pi_b(x): the learned action for b_i, the backup otherwise."""
-    backup = world.backup(x)
+def _pi_b(
+    world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool], z: np.ndarray | None = None
+) -> np.ndarray:
+    """pi_b(x): the learned action for b_i, the backup otherwise (z: the obstacles)."""
+    backup = world.backup(x, z)
     return np.array([u_hat[i] if b[i] else backup[i] for i in range(len(b))], F32)
 
 
-def _simulated(world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool]) -> np.ndarray:
+def _simulated(
+    world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool], z: np.ndarray | None = None
+) -> np.ndarray:
     """f^(pi_b)(x), with a non-finite learned action simulated as the backup."""
     finite = [bool(np.all(np.isfinite(u_hat[i]))) for i in range(len(b))]
-    return world.step(x, _pi_b(world, x, u_hat, [b[i] and finite[i] for i in range(len(b))]))
+    kept = [b[i] and finite[i] for i in range(len(b))]
+    return world.step(x, _pi_b(world, x, u_hat, kept, z))
 
 
-def _eta(world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool]) -> Decision:
+def _eta(
+    world: Cars, x: np.ndarray, u_hat: np.ndarray, b: list[bool], z: np.ndarray | None = None
+) -> Decision:
     """eta_rec <- IsRecoverable(f^(pi_b)(x)); a non-finite learned action is irrecoverable."""
-    (eta,) = yield [(x, _simulated(world, x, u_hat, b))]
+    (eta,) = yield [(x, _simulated(world, x, u_hat, b, z))]
     finite = [bool(np.all(np.isfinite(u_hat[i]))) for i in range(len(b))]
     return [bool(eta[i]) and (finite[i] or not b[i]) for i in range(len(b))]
 
 
-def mamps(world: Cars, x: np.ndarray, u_hat: np.ndarray) -> Decision:
-    """Algorithm 1. Returns (b, actions, checks), or DIVERGES where the literal loop never ends."""
+def mamps(world: Cars, x: np.ndarray, u_hat: np.ndarray, z: np.ndarray | None = None) -> Decision:
+    """Algorithm 1. Returns (b, actions, checks), or DIVERGES where the literal loop never ends.
+
+    `z` (M, 2): the state's obstacles, which the swerve backup needs (as do naive and exact).
+    """
     n = len(x)
     checks = 0
     b = [True] * n  # line 1
     while True:  # line 2
-        eta = yield from _eta(world, x, u_hat, b)  # line 3
+        eta = yield from _eta(world, x, u_hat, b, z)  # line 3
         checks += 1
         if all(eta):  # line 4
-            return b, _pi_b(world, x, u_hat, b), checks  # line 5
+            return b, _pi_b(world, x, u_hat, b, z), checks  # line 5
         b_new = [b[i] and eta[i] for i in range(n)]  # lines 7-9
         if b_new == b:  # line 10
             if not any(b):
@@ -187,14 +224,14 @@ def mamps(world: Cars, x: np.ndarray, u_hat: np.ndarray) -> Decision:
             b = b_new  # line 13
 
 
-def naive(world: Cars, x: np.ndarray, u_hat: np.ndarray) -> Decision:
+def naive(world: Cars, x: np.ndarray, u_hat: np.ndarray, z: np.ndarray | None = None) -> Decision:
     """Algorithm 3. Returns (b, actions, certified), certified by checking the backup too."""
     n = len(x)
-    eta = yield from _eta(world, x, u_hat, [True] * n)
+    eta = yield from _eta(world, x, u_hat, [True] * n, z)
     if all(eta):
         return [True] * n, np.asarray(u_hat, F32), True
-    eta_backup = yield from _eta(world, x, u_hat, [False] * n)
-    return [False] * n, _pi_b(world, x, u_hat, [False] * n), all(eta_backup)
+    eta_backup = yield from _eta(world, x, u_hat, [False] * n, z)
+    return [False] * n, _pi_b(world, x, u_hat, [False] * n, z), all(eta_backup)
 
 
 def exact_order(n: int) -> list[list[bool]]:
@@ -203,15 +240,15 @@ def exact_order(n: int) -> list[list[bool]]:
     return sorted(configs, key=lambda c: -sum(c))  # stable sort keeps the product's order
 
 
-def exact(world: Cars, x: np.ndarray, u_hat: np.ndarray) -> Decision:
+def exact(world: Cars, x: np.ndarray, u_hat: np.ndarray, z: np.ndarray | None = None) -> Decision:
     """Equation (1). Returns (b, actions, certified); all-backup if nothing is recoverable."""
     configs = exact_order(len(x))
-    etas = yield [(x, _simulated(world, x, u_hat, b)) for b in configs]
+    etas = yield [(x, _simulated(world, x, u_hat, b, z)) for b in configs]
     finite = [bool(np.all(np.isfinite(r))) for r in u_hat]
     for b, eta in zip(configs, etas, strict=True):
         if all(bool(e) and (f or not bi) for e, f, bi in zip(eta, finite, b, strict=True)):
-            return b, _pi_b(world, x, u_hat, b), True
-    return [False] * len(x), _pi_b(world, x, u_hat, [False] * len(x)), False
+            return b, _pi_b(world, x, u_hat, b, z), True
+    return [False] * len(x), _pi_b(world, x, u_hat, [False] * len(x), z), False
 
 
 def decide(

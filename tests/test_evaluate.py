@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import jax
@@ -10,13 +11,59 @@ import numpy as np
 import pytest
 
 from mamps.cars import CarState, CarWorld
-from mamps.evaluate import Episode, StepRecord, episode_rows, summarize, wilson_interval
+from mamps.episode import STUCK_STEPS, Episode, StepRecord, episode_keys, outcomes, run_episodes
+from mamps.evaluate import episode_rows, summarize, wilson_interval
 from mamps.experiments import (
     evaluate_command,
     evaluate_setting,
+    markdown_table,
     parse_methods,
     reproduce_command,
+    write_csv,
 )
+from mamps.named import make_shield
+
+
+def _episodes(
+    reached: np.ndarray,
+    *,
+    speeds: np.ndarray | None = None,
+    safe: np.ndarray | None = None,
+    safe_sampled: np.ndarray | None = None,
+    use_learned: np.ndarray | None = None,
+    iterations: np.ndarray | None = None,
+    certified: np.ndarray | None = None,
+    start_reached: np.ndarray | None = None,
+) -> Episode:
+    """Hand-built episodes (e, t, n) = reached.shape; what is not given is benign."""
+    e, t, n = reached.shape
+    agents = np.zeros((e, t, n, 4), np.float32)
+    if speeds is not None:
+        agents[..., 2] = speeds
+    steps = StepRecord(
+        agents=agents,
+        actions=np.zeros((e, t, n, 2), np.float32),
+        use_learned=np.ones((e, t, n), bool) if use_learned is None else use_learned,
+        safe=np.ones((e, t, n), bool) if safe is None else safe,
+        safe_sampled=np.ones((e, t, n), bool) if safe_sampled is None else safe_sampled,
+        reached=reached,
+        reward=np.arange(e * t * n, dtype=np.float32).reshape(e, t, n),
+        iterations=np.ones((e, t), np.int32) if iterations is None else iterations,
+        certified=np.ones((e, t), bool) if certified is None else certified,
+    )
+    start = CarState(
+        agents=np.zeros((e, n, 4), np.float32),
+        goals=np.zeros((e, n, 2)),
+        obstacles=np.zeros((e, 1, 2)),
+        t=np.zeros(e, np.int32),
+        invalid_action=np.zeros((e, n), bool),
+    )
+    return Episode(
+        start=start,
+        start_safe=np.ones((e, n), bool),
+        start_reached=np.zeros((e, n), bool) if start_reached is None else start_reached,
+        steps=steps,
+    )
 
 
 def _hand_episodes() -> Episode:
@@ -31,31 +78,39 @@ def _hand_episodes() -> Episode:
     reached[1, 0, 1] = True  # ... agent 1 passes over its goal early
     use_learned = np.ones((e, t, n), bool)
     use_learned[0, :, 0] = False  # episode 0: agent 0 on the backup for 3 steps
-    reward = np.arange(e * t * n, dtype=np.float32).reshape(e, t, n)
-    steps = StepRecord(
-        agents=np.zeros((e, t, n, 4), np.float32),
-        actions=np.zeros((e, t, n, 2), np.float32),
-        use_learned=use_learned,
+    return _episodes(
+        reached,
         safe=safe,
         safe_sampled=safe_sampled,
-        reached=reached,
-        reward=reward,
+        use_learned=use_learned,
         iterations=np.array([[1, 2, 1], [1, 1, 1]], np.int32),
         certified=np.array([[True, True, False], [True, True, True]]),
     )
-    start = CarState(
-        agents=np.zeros((e, n, 4), np.float32),
-        goals=np.zeros((e, n, 2)),
-        obstacles=np.zeros((e, 1, 2)),
-        t=np.zeros(e, np.int32),
-        invalid_action=np.zeros((e, n), bool),
-    )
-    return Episode(
-        start=start,
-        start_safe=np.ones((e, n), bool),
-        start_reached=np.zeros((e, n), bool),
-        steps=steps,
-    )
+
+
+T_LIVE = STUCK_STEPS + 20
+
+
+def _liveness_episodes() -> Episode:
+    """Two episodes, four agents, STUCK_STEPS + 20 steps, with known liveness outcomes."""
+    e, t, n = 2, T_LIVE, 4
+    speeds = np.zeros((e, t, n), np.float32)
+    reached = np.zeros((e, t, n), bool)
+    start_reached = np.zeros((e, n), bool)
+    use_learned = np.ones((e, t, n), bool)
+    # Episode 0.
+    speeds[0, : t - STUCK_STEPS, 0] = 0.5  # agent 0: at rest for the last 100 steps: stuck
+    use_learned[0, 20:50, 0] = False  # ... 30 steps on the backup
+    speeds[0, : t - STUCK_STEPS + 1, 1] = 0.5  # agent 1: at rest for 99 of them: not stuck
+    reached[0, 9:, 2] = True  # agent 2: arrives at step 10 and rests there: not stuck
+    start_reached[0, 3] = True  # agent 3: at its goal from the start, at rest: 0 steps
+    reached[0, :, 3] = True
+    # Episode 1.
+    reached[1, [0, 50], 0] = True  # agent 0: passes over its goal at steps 1 and 51
+    speeds[1, -1, 1] = 0.1  # agent 1: moves at the last step only: not stuck
+    # agent 2: never reached, never moves: stuck
+    speeds[1, :, 3] = 1e-7  # agent 3: creeps (not exactly at rest): not stuck
+    return _episodes(reached, speeds=speeds, use_learned=use_learned, start_reached=start_reached)
 
 
 def test_metrics_match_hand_counts():
@@ -64,10 +119,15 @@ def test_metrics_match_hand_counts():
     assert [r["agents_safe_sampled"] for r in rows] == [2, 2]
     assert [r["agents_reached"] for r in rows] == [0, 2]
     assert [r["backup_steps"] for r in rows] == [3, 0]
+    # Episodes shorter than STUCK_STEPS never count as stuck, even at rest throughout.
+    assert [r["agents_stuck"] for r in rows] == [0, 0]
+    assert [r["steps_to_goal_sum"] for r in rows] == [0, 3 + 1]
     s = summarize(rows)
     assert s["pr_safe"] == pytest.approx(3 / 4)
     assert s["pr_safe_sampled"] == pytest.approx(1.0)
     assert s["pr_goal"] == pytest.approx(2 / 4)
+    assert s["pr_stuck"] == 0.0
+    assert s["mean_steps_to_goal"] == pytest.approx(4 / 2)  # over the two that reached
     assert s["backup_fraction"] == pytest.approx(3 / 12)
     assert s["mean_iterations"] == pytest.approx(7 / 6)
     assert s["certified_fraction"] == pytest.approx(5 / 6)
@@ -75,6 +135,60 @@ def test_metrics_match_hand_counts():
     assert s["mean_return"] == pytest.approx(total / 2)
     lo, hi = s["pr_safe_ci"]
     assert lo < 0.75 < hi
+    assert np.isnan(summarize(rows[:1])["mean_steps_to_goal"])  # nobody reached
+
+
+def test_liveness_metrics_match_hand_counts():
+    rows = episode_rows(_liveness_episodes())
+    assert [r["agents_stuck"] for r in rows] == [1, 1]
+    assert [r["agents_reached"] for r in rows] == [2, 1]
+    assert [r["steps_to_goal_sum"] for r in rows] == [10 + 0, 1]
+    s = summarize(rows)
+    assert s["pr_stuck"] == pytest.approx(2 / 8)
+    lo, hi = s["pr_stuck_ci"]
+    assert lo < 2 / 8 < hi
+    assert s["mean_steps_to_goal"] == pytest.approx(11 / 3)
+    assert s["backup_fraction"] == pytest.approx(30 / (8 * T_LIVE))
+
+
+def test_outcomes_of_hand_built_episodes():
+    out = outcomes(_liveness_episodes())
+    np.testing.assert_array_equal(
+        out.stuck, [[True, False, False, False], [False, False, True, False]]
+    )
+    np.testing.assert_array_equal(out.steps_to_goal, [[-1, -1, 10, 0], [1, -1, -1, -1]])
+    np.testing.assert_array_equal(out.backup_steps, [[30, 0, 0, 0], [0, 0, 0, 0]])
+    assert out.n_steps == T_LIVE
+    assert out.pr_stuck == pytest.approx(2 / 8)
+    assert out.pr_goal == pytest.approx(3 / 8)
+    assert out.mean_steps_to_goal == pytest.approx(11 / 3)
+    assert out.intervention_rate == pytest.approx(30 / (8 * T_LIVE))
+    short = outcomes(_hand_episodes())
+    assert not np.any(short.stuck) and short.pr_stuck == 0.0
+    np.testing.assert_array_equal(short.steps_to_goal, [[-1, -1], [3, 1]])
+    assert short.mean_steps_to_goal == pytest.approx(2.0)
+    assert short.intervention_rate == pytest.approx(3 / 12)
+    first = outcomes(jax.tree.map(lambda a: a[:1], _hand_episodes()))
+    assert np.isnan(first.mean_steps_to_goal)  # nobody reached
+
+
+def test_markdown_table_and_csv_carry_the_liveness_metrics(tmp_path):
+    rows = episode_rows(_liveness_episodes())
+    head = {"agents": 4, "obstacles": 1, "policy": "goal", "method": "mamps", "backup": "brake"}
+    summary = {**head, **summarize(rows), "latency_us_median": 1.0, "latency_us_p99": 2.0}
+    table = markdown_table([summary]).splitlines()
+    columns = [c.strip() for c in table[0].strip("|").split("|")]
+    cells = dict(zip(columns, (c.strip() for c in table[2].strip("|").split("|")), strict=True))
+    assert len(table[1].split("|")) == len(table[0].split("|"))
+    assert cells["Pr(stuck) [95% CI]"].startswith("0.250 [")
+    assert cells["steps to goal"] == "3.7"
+    path = tmp_path / "episodes.csv"
+    write_csv(path, [{**head, **row} for row in rows])
+    with path.open() as f:
+        read = list(csv.DictReader(f))
+    assert [int(r["agents_stuck"]) for r in read] == [1, 1]
+    assert [int(r["steps_to_goal_sum"]) for r in read] == [10, 1]
+    assert {r["backup"] for r in read} == {"brake"}
 
 
 def test_wilson_interval_known_values():
@@ -134,6 +248,7 @@ def test_trajectory_file_replays_through_world_step(tmp_path):
     assert data["goals"].shape == (e, 2, 2) and data["obstacles"].shape == (e, 2, 2)
     assert data["actions"].shape == (e, t, 2, 2) and data["use_learned"].shape == (e, t, 2)
     assert str(data["method"]) == "mamps" and str(data["policy"]) == "nan"
+    assert str(data["backup"]) == "swerve"  # the library default
     world = CarWorld(n_agents=2, n_obstacles=2)
     agents0 = np.concatenate(
         [data["positions"][:, 0], data["speeds"][:, 0, :, None], data["headings"][:, 0, :, None]],
@@ -174,11 +289,15 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
         "obstacles",
         "policy",
         "method",
+        "backup",
+        "trained_shield",
         "episodes",
         "seed",
         "pr_safe",
         "pr_safe_sampled",
         "pr_goal",
+        "pr_stuck",
+        "mean_steps_to_goal",
         "mean_return",
         "backup_fraction",
         "mean_iterations",
@@ -190,6 +309,38 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
     assert all(r["latency_us_median"] > 0 for r in rows)
     with pytest.raises(SystemExit, match="overwrite"):
         evaluate_command(agents=2, obstacles=1, policy="goal", methods="none", episodes=2, json=out)
+
+
+@pytest.mark.parametrize("backup", ["brake", "swerve"])
+def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backup):
+    from mamps.cli import main
+
+    paths = {name: tmp_path / f"out.{name}" for name in ("json", "csv", "npz")}
+    main(
+        [
+            "evaluate",
+            *("--agents", "2", "--obstacles", "1", "--policy", "adversarial"),
+            *("--methods", "mamps", "--episodes", "2", "--backup", backup),
+            *("--json", str(paths["json"]), "--csv", str(paths["csv"])),
+            *("--save-trajectories", str(paths["npz"])),
+        ]
+    )
+    (row,) = json.loads(paths["json"].read_text())["rows"]
+    assert row["backup"] == backup and row["trained_shield"] is None
+    assert {"pr_stuck", "pr_stuck_ci", "mean_steps_to_goal"} <= set(row)
+    assert 0 <= row["pr_stuck"] <= 1 and len(row["pr_stuck_ci"]) == 2
+    with paths["csv"].open() as f:
+        episodes = list(csv.DictReader(f))
+    assert len(episodes) == 2 and {e["backup"] for e in episodes} == {backup}
+    assert {"agents_stuck", "steps_to_goal_sum"} <= set(episodes[0])
+    data = np.load(paths["npz"])
+    assert str(data["backup"]) == backup
+    # The backup's actions are the chosen backup's: straight braking, or braking with a swerve.
+    backup_actions = data["actions"][~data["use_learned"]]
+    assert len(backup_actions) > 0  # the adversarial policy needs the shield
+    np.testing.assert_array_equal(backup_actions[:, 0], -CarWorld(2, 1).max_accel)
+    swerved = np.any(backup_actions[:, 1] != 0)
+    assert swerved == (backup == "swerve")
 
 
 @pytest.mark.slow
@@ -222,8 +373,6 @@ def test_unshielded_episodes_without_checks_match_method_none_and_trainer_outcom
     # shield=None (the trainer's held-out evaluation) runs the same episodes as method "none",
     # without spending a check; the trainer's outcomes are these episodes' per-agent results.
     from mamps.baselines import random_policy
-    from mamps.evaluate import episode_keys, make_shield, run_episodes
-    from mamps.maddpg.evaluation import outcomes
 
     world = CarWorld(n_agents=3, n_obstacles=3)
     keys = episode_keys(5, 8)

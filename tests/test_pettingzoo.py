@@ -99,6 +99,7 @@ def test_step_matches_the_world_and_truncates() -> None:
             assert rewards[a] == pytest.approx(float(want_rew[i]), rel=1e-5, abs=1e-6)
             assert infos[a]["safe"] == bool(want_safe[i])
             assert infos[a]["invalid_action"] is False
+            assert set(infos[a]) == {"reached", "safe", "invalid_action"}  # no shield's keys
             assert terms[a] is False
             assert truncs[a] is (t == 4)
             assert isinstance(rewards[a], float)
@@ -177,6 +178,7 @@ def _adversarial_episode(shield: str | None) -> tuple[bool, list[bool], int]:
         *_, infos = env.step(actions)
         unsafe |= not all(infos[a]["safe"] for a in AGENTS)
         if shield is not None:
+            assert all(set(infos[a]) >= {"intervened", "certified"} for a in AGENTS)
             certified.append(all(infos[a]["certified"] for a in AGENTS))
             interventions += sum(infos[a]["intervened"] for a in AGENTS)
     return unsafe, certified, interventions
@@ -188,3 +190,40 @@ def test_shield_stops_an_adversarial_policy_from_colliding() -> None:
     assert unsafe  # the policy does collide on its own
     unsafe, certified, interventions = _adversarial_episode("mamps")
     assert not unsafe and all(certified) and interventions > 0
+
+
+@pytest.mark.parametrize(("backup", "other"), [("brake", "swerve"), ("swerve", "brake")])
+def test_shielded_env_uses_the_worlds_backup(backup: str, other: str) -> None:
+    # Every step is the world's step of the shield's output, whose replaced actions are this
+    # world's backup, and not the other backup's (the check can tell the two apart).
+    import dataclasses
+
+    from mamps.baselines import adversarial_policy
+
+    env = pettingzoo_env(seed=0, shield="mamps", episode_steps=150, backup_policy=backup)
+    world: CarWorld = env.world
+    assert world.backup_policy == backup
+    policy = jax.jit(adversarial_policy(world))
+    step = jax.jit(world.step)
+    backups = {
+        b: jax.jit(dataclasses.replace(world, backup_policy=b).backup) for b in (backup, other)
+    }
+    env.reset()
+    key = jax.random.key(0)
+    intervened_steps, told_apart = 0, 0
+    while env.agents:
+        state = env.world_state
+        proposed = np.asarray(policy(state, key))
+        *_, infos = env.step({a: proposed[i] for i, a in enumerate(AGENTS)})
+        replaced = np.array([infos[a]["intervened"] for a in AGENTS])
+        if not replaced.any():
+            continue
+        intervened_steps += 1
+        executed = {
+            b: np.where(replaced[:, None], np.asarray(f(state)), proposed)
+            for b, f in backups.items()
+        }
+        want = np.asarray(step(state, executed[backup]).agents)
+        np.testing.assert_allclose(env.world_state.agents, want, rtol=1e-6, atol=1e-6)
+        told_apart += not np.allclose(np.asarray(step(state, executed[other]).agents), want)
+    assert intervened_steps > 0 and told_apart > 0

@@ -8,6 +8,7 @@ import inspect
 import math
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,10 +18,14 @@ from hypothesis import strategies as st
 
 import reference_shield as ref
 from mamps import CarState, CarWorld, scenarios, shield
+from mamps.cars import BACKUP_POLICIES
 from mamps.shield import Shield, is_recoverable
 
 MODES = ("swept", "sampled")
+REFERENCE_BACKUP = "brake"
+"""The transcription's backup: the paper's (full braking, straight)."""
 PARITY_STATES = 1000
+SWERVE_PARITY_STATES = 300
 OBSTACLES = 3
 
 # --------------------------------------------------------------------------- random states
@@ -107,9 +112,11 @@ def as_state(agents: jax.Array, goals: jax.Array, obstacles: jax.Array) -> CarSt
 
 
 @functools.cache
-def batched_decisions(n: int, m: int, safety: str, methods: tuple[str, ...]) -> Callable:
+def batched_decisions(
+    n: int, m: int, safety: str, methods: tuple[str, ...], backup: str
+) -> Callable:
     """One compiled program: every method in `methods`, vmapped over a batch of states."""
-    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety)
+    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety, backup_policy=backup)
     shields = {name: Shield(world, method=name) for name in methods}
 
     def decide(agents, goals, obstacles, proposed):
@@ -123,19 +130,31 @@ def batched_decisions(n: int, m: int, safety: str, methods: tuple[str, ...]) -> 
     return jax.jit(jax.vmap(decide))
 
 
-def run_jax(states: dict[str, np.ndarray], safety: str, methods: tuple[str, ...]) -> dict:
+def run_jax(
+    states: dict[str, np.ndarray],
+    safety: str,
+    methods: tuple[str, ...],
+    backup: str = REFERENCE_BACKUP,
+) -> dict:
     n, m = states["agents"].shape[1], states["obstacles"].shape[1]
-    fn = batched_decisions(n, m, safety, methods)
+    fn = batched_decisions(n, m, safety, methods, backup)
     out = fn(states["agents"], states["goals"], states["obstacles"], states["proposed"])
     return jax.tree.map(np.asarray, out)
 
 
-def run_reference(states: dict[str, np.ndarray], safety: str, algorithm: Callable) -> list:
+def reference_cars(n: int, m: int, safety: str, backup: str) -> ref.Cars:
+    return ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept", backup_policy=backup)
+
+
+def run_reference(
+    states: dict[str, np.ndarray], safety: str, algorithm: Callable, backup: str = REFERENCE_BACKUP
+) -> list:
     n, m = states["agents"].shape[1], states["obstacles"].shape[1]
-    world = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
+    world = reference_cars(n, m, safety, backup)
     horizon = CarWorld().recovery_horizon
     gens = (
-        algorithm(world, x, u) for x, u in zip(states["agents"], states["proposed"], strict=True)
+        algorithm(world, x, u, z)
+        for x, u, z in zip(states["agents"], states["proposed"], states["obstacles"], strict=True)
     )
     return ref.decide(world, gens, states["obstacles"], horizon)
 
@@ -146,13 +165,15 @@ def run_reference(states: dict[str, np.ndarray], safety: str, algorithm: Callabl
 INTERVENED: dict[tuple[int, str], float] = {}
 
 
-def assert_parity(states: dict[str, np.ndarray], safety: str) -> tuple[dict, int]:
+def assert_parity(
+    states: dict[str, np.ndarray], safety: str, backup: str = REFERENCE_BACKUP
+) -> tuple[dict, int]:
     """MAMPS, naive and none agree with the transcription on every state; (got, diverged)."""
     count, n = states["agents"].shape[:2]
-    got = run_jax(states, safety, ("none", "naive", "mamps"))
-    want_mamps = run_reference(states, safety, ref.mamps)
-    want_naive = run_reference(states, safety, ref.naive)
-    backup = np.broadcast_to(np.float32([-1.0, 0.0]), (n, 2))
+    got = run_jax(states, safety, ("none", "naive", "mamps"), backup)
+    want_mamps = run_reference(states, safety, ref.mamps, backup)
+    want_naive = run_reference(states, safety, ref.naive, backup)
+    cars = reference_cars(n, states["obstacles"].shape[1], safety, backup)
     diverged = 0
     for k in range(count):
         g = {name: {key: val[k] for key, val in got[name].items()} for name in got}
@@ -160,7 +181,8 @@ def assert_parity(states: dict[str, np.ndarray], safety: str) -> tuple[dict, int
             diverged += 1
             assert not g["mamps"]["certified"]
             assert not g["mamps"]["use_learned"].any()
-            np.testing.assert_array_equal(g["mamps"]["actions"], backup)
+            want = cars.backup(states["agents"][k], states["obstacles"][k])
+            np.testing.assert_array_equal(g["mamps"]["actions"], want)
         else:
             b, actions, checks = want_mamps[k]
             assert g["mamps"]["certified"], k
@@ -197,6 +219,27 @@ def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) ->
     kept = {name: got[name]["use_learned"].sum(axis=1) for name in ("naive", "mamps")}
     both = got["naive"]["certified"] & got["mamps"]["certified"]
     assert (kept["mamps"][both] >= kept["naive"][both]).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("n", "safety"), [(3, "sampled"), (4, "swept")])
+def test_swerve_decisions_match_the_transcription(n: int, safety: str) -> None:
+    # The same parity with the swerve backup, transcribed in tests/reference_shield.py
+    # (the states were drawn recoverable under the brake; under the swerve they are a mix too).
+    states = random_states(seed=n, n=n, m=OBSTACLES, count=SWERVE_PARITY_STATES)
+    got, diverged = assert_parity(states, safety, backup="swerve")
+    intervened = ~got["mamps"]["use_learned"].all(axis=1)
+    partial = got["mamps"]["use_learned"].any(axis=1) & intervened
+    on_backup = ~got["mamps"]["use_learned"]
+    steering = got["mamps"]["actions"][..., 1][on_backup]
+    print(
+        f"N={n} {safety} swerve: MAMPS intervened in {intervened.mean():.1%} of states, "
+        f"partially in {partial.mean():.1%}; all-backup failed in {diverged / len(intervened):.1%}"
+        f"; {np.mean(steering != 0):.1%} of the backup actions steer"
+    )
+    assert 0.1 < intervened.mean() < 0.9 and partial.mean() > 0.05
+    assert 0.5 < np.mean(np.abs(steering) == np.float32(math.pi / 4)) < 1
+    assert np.all((steering == 0) | (np.abs(steering) == np.float32(math.pi / 4)))
 
 
 def grazing_states(seed: int, count: int) -> dict[str, np.ndarray]:
@@ -239,11 +282,16 @@ def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcriptio
     assert (eta_swept <= eta_sampled).all() and (eta_swept < eta_sampled).any()
 
 
-@pytest.mark.parametrize(("n", "safety"), [(2, "sampled"), (3, "swept"), (4, "swept")])
-def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(n: int, safety: str) -> None:
+@pytest.mark.parametrize(
+    ("n", "safety", "backup"),
+    [(2, "sampled", "brake"), (3, "swept", "brake"), (4, "swept", "brake"), (3, "swept", "swerve")],
+)
+def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(
+    n: int, safety: str, backup: str
+) -> None:
     states = random_states(seed=100 + n, n=n, m=OBSTACLES, count=200)
-    got = run_jax(states, safety, ("mamps", "exact"))
-    want = run_reference(states, safety, ref.exact)
+    got = run_jax(states, safety, ("mamps", "exact"), backup)
+    want = run_reference(states, safety, ref.exact, backup)
     for k, (b, actions, certified) in enumerate(want):
         assert got["exact"]["certified"][k] == certified, k
         np.testing.assert_array_equal(got["exact"]["use_learned"][k], b, err_msg=f"state {k}")
@@ -282,13 +330,16 @@ def full_length_check(world: CarWorld, state: CarState, horizon: int) -> jax.Arr
     return rec
 
 
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
 @pytest.mark.parametrize("safety", MODES)
-def test_is_recoverable_early_exit_equals_full_length_and_reference(safety: str) -> None:
+def test_is_recoverable_early_exit_equals_full_length_and_reference(
+    safety: str, backup: str
+) -> None:
     n, m = 4, OBSTACLES
-    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety)
+    world = CarWorld(n_agents=n, n_obstacles=m, safety=safety, backup_policy=backup)
     states = random_states(seed=7, n=n, m=m, count=300)
     batch = jax.vmap(as_state)(states["agents"], states["goals"], states["obstacles"])
-    cars = ref.Cars(n_agents=n, n_obstacles=m, swept=safety == "swept")
+    cars = reference_cars(n, m, safety, backup)
     horizons = (1, 2, 60, 121)
 
     def both(state: CarState) -> dict:
@@ -326,8 +377,13 @@ STEPS = 300
 EPISODES = 8
 
 
-def world_for(n: int) -> CarWorld:
-    return CarWorld(n_agents=n, n_obstacles=OBSTACLES, arena_half_width=1.0 if n <= 4 else 1.3)
+def world_for(n: int, backup: str) -> CarWorld:
+    return CarWorld(
+        n_agents=n,
+        n_obstacles=OBSTACLES,
+        arena_half_width=1.0 if n <= 4 else 1.3,
+        backup_policy=backup,
+    )
 
 
 def policies(world: CarWorld, state: CarState, key: jax.Array, which: jax.Array) -> jax.Array:
@@ -347,9 +403,9 @@ def policies(world: CarWorld, state: CarState, key: jax.Array, which: jax.Array)
 
 
 @functools.cache
-def episodes(n: int) -> Callable:
+def episodes(n: int, backup: str) -> Callable:
     """keys (E,), policy id -> per-episode (shielded unsafe, all certified, unshielded unsafe)."""
-    world = world_for(n)
+    world = world_for(n, backup)
     sh = Shield(world, method="mamps")
 
     def one(key, which):
@@ -373,22 +429,26 @@ def episodes(n: int) -> Callable:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
 @pytest.mark.parametrize("n", [2, 3, 4, 8])
 @settings(max_examples=3, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), which=st.sampled_from([0, 1, 2]))
-def test_theorem_1_shielded_episodes_are_never_unsafe(n: int, seed: int, which: int) -> None:
+def test_theorem_1_shielded_episodes_are_never_unsafe(
+    n: int, backup: str, seed: int, which: int
+) -> None:
     keys = jax.random.split(jax.random.key(seed), EPISODES)
-    unsafe, certified, _ = jax.tree.map(np.asarray, episodes(n)(keys, which))
+    unsafe, certified, _ = jax.tree.map(np.asarray, episodes(n, backup)(keys, which))
     assert not unsafe.any()
     assert certified.all()
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
 @pytest.mark.parametrize("n", [2, 3, 4, 8])
-def test_the_same_policies_collide_without_the_shield(n: int) -> None:
+def test_the_same_policies_collide_without_the_shield(n: int, backup: str) -> None:
     keys = jax.random.split(jax.random.key(1), EPISODES)
     for which in (0, 1, 2):
-        unsafe, certified, free_unsafe = jax.tree.map(np.asarray, episodes(n)(keys, which))
+        unsafe, certified, free_unsafe = jax.tree.map(np.asarray, episodes(n, backup)(keys, which))
         assert free_unsafe.any(), which
         assert not unsafe.any() and certified.all()
 
@@ -396,15 +456,21 @@ def test_the_same_policies_collide_without_the_shield(n: int) -> None:
 # --------------------------------------------------------------------------- Fig. 2
 
 
+@pytest.mark.parametrize("backup_policy", BACKUP_POLICIES)
 @pytest.mark.parametrize("safety", MODES)
-def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str) -> None:
-    world = CarWorld(n_agents=3, n_obstacles=3, safety=safety)
+def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str, backup_policy: str) -> None:
+    world = CarWorld(n_agents=3, n_obstacles=3, safety=safety, backup_policy=backup_policy)
     state, proposed = scenarios.fig2_state(world), scenarios.fig2_actions(world)
     backup = world.backup(state)
     assert world.safe(state).all()
+    # the lane cars' backup: straight, or swerving left (the obstacle, or the car in front,
+    # dead ahead; with float32 pi it lies a hair to their right)
+    swerve = world.max_steer if backup_policy == "swerve" else 0.0
+    np.testing.assert_array_equal(backup[:, 1], np.float32([0.0, swerve, swerve]))
     # the configurations MAMPS walks through, checked one by one with the `none` method
-    # (b, eta restricted to the agents b keeps learned); in the second the middle car, braking,
-    # is run into by the right one (both are in that contact, but only the right is learned)
+    # (b, eta restricted to the agents b keeps learned); in the second the middle car, on the
+    # backup, is run into by the right one (both are in that contact, but only the right is
+    # learned)
     walk = [([1, 1, 1], [1, 0, 1]), ([1, 0, 1], [1, 0, 0]), ([1, 0, 0], [1, 0, 0])]
     configs = jnp.asarray([b for b, _ in walk], bool)
 
@@ -432,16 +498,98 @@ def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str) -> None:
     np.testing.assert_array_equal(info.use_learned, [True, False, False])
 
 
+def test_fig2_layout_under_the_brake_is_the_euler_braking_distances() -> None:
+    # The layout search lands where the closed form puts it: the obstacle (short + long) / 2
+    # beyond the clearance, the gap (long - short) / 2, where short and long are the distances
+    # the middle car (speed 1) covers braking from now and from one step later.
+    world = CarWorld(n_agents=3, n_obstacles=3, backup_policy="brake")
+    dt, dv = world.dt, world.max_accel * world.dt
+
+    def braking_distance(v_next: float) -> float:
+        travel, v = 1.0 * dt, v_next  # the first step moves at the current speed
+        while v > 0:
+            travel, v = travel + v * dt, v - dv
+        return travel
+
+    short, long = braking_distance(1.0 - dv), braking_distance(1.0 + dv)
+    assert (short, long) == pytest.approx((0.5125, 0.563125), abs=1e-9)
+    state = scenarios.fig2_state(world)
+    to_obstacle = float(state.agents[1, 0] - state.obstacles[0, 0])
+    gap = float(state.agents[2, 0] - state.agents[1, 0])
+    assert to_obstacle == pytest.approx(world.obstacle_clearance + (short + long) / 2, abs=3e-6)
+    assert gap == pytest.approx(world.agent_clearance + (long - short) / 2, abs=3e-6)
+
+
 def test_fig2_rejects_other_worlds() -> None:
     with pytest.raises(ValueError, match="n_agents=3"):
         scenarios.fig2_state(CarWorld(n_agents=4))
 
 
+# --------------------------------------------------------------------------- liveness
+
+
+@functools.cache
+def goal_seeker(backup: str) -> tuple[CarWorld, Callable]:
+    """One car, one obstacle: start -> 300 MAMPS-shielded steps of full throttle at the goal.
+
+    The policy accelerates fully and steers at twice its heading error to the goal (clipped
+    by the world). Returns per step: the agent's state, reached, step-safe, certified.
+    """
+    world = CarWorld(n_agents=1, n_obstacles=1, backup_policy=backup)
+    sh = Shield(world, "mamps")
+
+    def policy(state: CarState) -> jax.Array:
+        to_goal = state.goals - state.positions
+        error = jnp.arctan2(to_goal[:, 1], to_goal[:, 0]) - state.headings
+        error = jnp.arctan2(jnp.sin(error), jnp.cos(error))
+        return jnp.stack([jnp.full(1, world.max_accel), 2.0 * error], axis=-1)
+
+    def step(state: CarState, _: None) -> tuple[CarState, tuple[jax.Array, ...]]:
+        actions, info = sh(state, policy(state))
+        nxt = world.step(state, actions)
+        return nxt, (nxt.agents[0], world.reached(nxt)[0], world.safe_step(state, nxt)[0],
+                     info.certified)  # fmt: skip
+
+    @jax.jit
+    def episode(start: CarState) -> tuple[jax.Array, ...]:
+        return jax.lax.scan(step, start, None, length=300)[1]
+
+    return world, episode
+
+
+def test_straight_braking_deadlocks_in_front_of_an_obstacle_and_the_swerve_gets_past() -> None:
+    # A car at speed 1 drives straight at an obstacle 1.0 ahead, towards a goal 0.6 beyond it
+    # and 0.08 to its left (the straight line to it passes 0.05 from the obstacle's centre, well
+    # inside the clearance 0.22). Under the brake the shield stops it facing the obstacle at
+    # the clearance, where every forward proposal is refused and a car at rest cannot turn: it
+    # never moves again. Under the swerve it stops turned away, drives on and reaches the goal.
+    outcome = {}
+    for backup in BACKUP_POLICIES:
+        world, episode = goal_seeker(backup)
+        start = world.make_state(
+            np.array([[-1.0, 0.0, 1.0, 0.0]]), np.array([[0.6, 0.08]]), np.array([[0.0, 0.0]])
+        )
+        agent, reached, safe, certified = jax.tree.map(np.asarray, episode(start))
+        assert safe.all() and certified.all(), backup
+        outcome[backup] = agent, reached
+    agent, reached = outcome["brake"]
+    assert not reached.any()
+    assert np.all(agent[-100:] == agent[-1]) and agent[-1, 2] == 0  # at rest, 100 steps on
+    to_obstacle = -agent[-1, :2]  # the obstacle is at the origin
+    distance = np.linalg.norm(to_obstacle)
+    assert CarWorld().obstacle_clearance <= distance < CarWorld().obstacle_clearance + 0.005
+    heading = np.array([np.cos(agent[-1, 3]), np.sin(agent[-1, 3])])
+    assert heading @ to_obstacle / distance > np.cos(0.3)  # facing it
+    agent, reached = outcome["swerve"]
+    assert reached.any()
+    assert np.argmax(reached) < 100  # 44 steps
+
+
 # --------------------------------------------------------------------------- edge cases
 
 
-def irrecoverable_starts() -> list[tuple[CarWorld, CarState]]:
-    world = CarWorld(n_agents=3, n_obstacles=1)
+def irrecoverable_starts(backup: str) -> tuple[CarWorld, list[CarState]]:
+    world = CarWorld(n_agents=3, n_obstacles=1, backup_policy=backup)
     goals = np.zeros((3, 2))
     overlap = world.make_state(
         np.array([[0.0, 0.0, 0.0, 0.0], [0.05, 0.0, 0.0, 0.0], [0.6, 0.6, 0.0, 0.0]]),
@@ -451,22 +599,27 @@ def irrecoverable_starts() -> list[tuple[CarWorld, CarState]]:
     rushing = world.make_state(
         np.array([[0.0, 0.0, 3.0, 0.0], [-0.6, 0.6, 0.0, 0.0], [0.6, 0.6, 1.0, 1.0]]),
         goals,
-        np.array([[0.4, 0.0]]),  # 0.4 ahead of a car that needs 1.8 to stop
+        # 0.3 ahead of a car that needs 1.8 to stop braking straight; swerving, it turns on a
+        # circle of radius L / tan(max_steer) = 0.1, but its first step is straight (0.075)
+        # and its second cuts within the clearance
+        np.array([[0.3, 0.0]]),
     )
-    return [(world, overlap), (world, rushing)]
+    return world, [overlap, rushing]
 
 
-@pytest.mark.parametrize("case", [0, 1])
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
 @pytest.mark.parametrize("method", ["naive", "mamps", "exact"])
-def test_irrecoverable_start_returns_backup_uncertified(case: int, method: str) -> None:
-    world, state = irrecoverable_starts()[case]
-    proposed = jnp.asarray([[1.0, 0.0]] * 3)  # straight on: only braking could help, too late
-    actions, info = jax.jit(Shield(world, method))(state, proposed)
-    assert not info.certified
-    assert not info.use_learned.any()
-    np.testing.assert_array_equal(actions, world.backup(state))
-    assert info.iterations <= (8 if method == "exact" else 3 + 1)
-    assert not info.recoverable.all()
+def test_irrecoverable_start_returns_backup_uncertified(method: str, backup: str) -> None:
+    world, starts = irrecoverable_starts(backup)
+    proposed = jnp.asarray([[1.0, 0.0]] * 3)  # straight on: only the backup could help, too late
+    decide = jax.jit(Shield(world, method))
+    for case, state in enumerate(starts):
+        actions, info = decide(state, proposed)
+        assert not info.certified, case
+        assert not info.use_learned.any()
+        np.testing.assert_array_equal(actions, world.backup(state))
+        assert info.iterations <= (8 if method == "exact" else 3 + 1)
+        assert not info.recoverable.all()
 
 
 def test_nan_proposal_gets_the_backup_and_out_of_range_is_simulated_clipped() -> None:
@@ -621,13 +774,27 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
     )
 
 
-@pytest.mark.parametrize("safety", ["swept", "sampled"])
-def test_check_system_passes_the_car_world_and_the_line(safety: str) -> None:
-    world = CarWorld(n_agents=4, n_obstacles=3, safety=safety)
-    states = moving_car_states(world, 3, 256)
-    assert shield.check_system(world, states) == {"states": 256, "agent_states": 1024}
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
+@pytest.mark.parametrize("safety", MODES)
+def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
+    # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds
+    # at rest (every car stable, most with something ahead to swerve from), and resets
+    world = CarWorld(n_agents=4, n_obstacles=3, safety=safety, backup_policy=backup)
+    moving = moving_car_states(world, 3, 256)
+    at_rest = eqx.tree_at(lambda s: s.agents, moving, moving.agents.at[..., 2].set(0.0))
+    assert jax.vmap(world.stable)(at_rest).all()
+    states = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), moving, at_rest)
+    assert shield.check_system(world, states) == {"states": 512, "agent_states": 2048}
+    steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
+    if backup == "swerve":
+        assert np.mean(steering != 0) > 0.5  # most of the cars have something ahead
+    else:
+        assert not steering.any()
     resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
     assert shield.check_system(world, resets)["states"] == 32
+
+
+def test_check_system_passes_the_line() -> None:
     line = Line()
     starts = jnp.asarray([[[-1.5, v], [0.0, -v], [1.5, 0.5 * v]] for v in (0.0, 1.0, 2.0, -2.0)])
     assert shield.check_system(line, starts)["agent_states"] == 12

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mamps import CarState, CarWorld
-from mamps.cars import PLACEMENT_DENSITY, _segment_within
+from mamps.cars import BACKUP_POLICIES, PLACEMENT_DENSITY, _segment_within
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -136,6 +136,8 @@ def rollout(world: CarWorld, key: jax.Array, steps: int) -> CarState:
         ({"bonus_weight": -1.0}, "bonus_weight=-1.0"),
         ({"collision_weight": -1.0}, "collision_weight=-1.0"),
         ({"safety": "exact"}, "safety='exact'"),
+        ({"backup_policy": "nosuch"}, "backup_policy='nosuch'"),
+        ({"backup_policy": "Brake"}, "backup_policy='Brake' is invalid: it must be \"brake\" or"),
         ({"episode_steps": 0}, "episode_steps=0"),
         ({"n_agents": 64, "n_obstacles": 16}, "arena_half_width=1.0"),
         ({"arena_half_width": 0.1}, "arena_half_width=0.1"),
@@ -454,7 +456,8 @@ def test_one_step_by_hand() -> None:
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("column", [0, 1])
-def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
+def test_non_finite_action_becomes_the_brake(bad: float, column: int) -> None:
+    # Full braking, straight, whatever the shield's backup (the paper's brake or the swerve).
     world = CarWorld(n_agents=4, n_obstacles=1)
     state = jax.tree.map(lambda a: a[0], random_states(world, 9, 1))
     actions = random_actions(world, 10, (4,))
@@ -464,7 +467,7 @@ def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
     for step in (world.step, jax.jit(world.step)):
         nxt = step(state, jnp.asarray(broken))
         expected = actions.copy()
-        expected[[1, 3]] = np.asarray(world.backup(state))[[1, 3]]
+        expected[[1, 3]] = [-world.max_accel, 0.0]
         assert trees_equal(nxt.agents, step(state, jnp.asarray(expected)).agents)
         np.testing.assert_array_equal(nxt.invalid_action, [False, True, False, True])
         assert np.all(np.isfinite(nxt.agents))
@@ -472,8 +475,9 @@ def test_non_finite_action_becomes_backup(bad: float, column: int) -> None:
     assert not np.any(world.step(nxt, jnp.asarray(actions)).invalid_action)
 
 
-def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one() -> None:
-    world = CarWorld()
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
+def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one(backup: str) -> None:
+    world = CarWorld(backup_policy=backup)
     state = jax.tree.map(lambda a: a[0], random_states(world, 2, 1))
     states = jax.lax.scan(
         lambda s, _: (world.step(s, world.backup(s)), s.agents),
@@ -486,6 +490,129 @@ def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one() -> None:
     assert np.all(states[-1, :, 2] == 0) and states[-2, -1, 2] > 0
     # A car at rest stays where it is, heading unchanged.
     np.testing.assert_array_equal(states[:, 0], np.broadcast_to(states[0, 0], states[:, 0].shape))
+
+
+def one_car(heading: float, obstacle: tuple[float, float], speed: float = 1.0) -> CarState:
+    """A swerve world's state: one car at the origin with `heading`, one obstacle."""
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    return world.make_state(
+        np.array([[0.0, 0.0, speed, heading]]), np.zeros((1, 2)), np.array([obstacle])
+    )
+
+
+@pytest.mark.parametrize(
+    ("heading", "obstacle", "side"),
+    [
+        (0.0, (0.5, 0.2), -1),  # ahead-left: steer right
+        (0.0, (0.5, -0.2), +1),  # ahead-right: steer left
+        (0.0, (0.5, 0.0), +1),  # dead ahead: left
+        (0.0, (0.05, 0.9), -1),  # barely ahead, far to the left: still counts
+        (math.pi / 2, (-0.2, 0.5), -1),  # heading +y: -x is its left
+        (math.pi / 2, (0.2, 0.5), +1),
+        (-3 * math.pi / 4, (-0.5, -0.2), +1),  # heading down-left: (-0.5, -0.2) is to its right
+        (-3 * math.pi / 4, (-0.2, -0.5), -1),
+        (12 * math.pi, (0.5, 0.2), -1),  # headings are not wrapped; six turns are none
+    ],
+)
+def test_swerve_steers_fully_away_from_the_object_ahead(
+    heading: float, obstacle: tuple[float, float], side: int
+) -> None:
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    assert world.backup_policy == "swerve"  # the default
+    action = np.asarray(world.backup(one_car(heading, obstacle)))
+    np.testing.assert_array_equal(action, np.float32([[-world.max_accel, side * world.max_steer]]))
+
+
+@pytest.mark.parametrize(
+    ("heading", "obstacle"),
+    [(0.0, (-0.5, 0.1)), (0.0, (-0.01, -0.3)), (0.0, (0.0, 0.4)), (math.pi / 2, (0.3, -0.01))],
+    ids=["behind", "behind-right", "abeam", "turned-away"],
+)
+def test_swerve_goes_straight_when_nothing_is_ahead(
+    heading: float, obstacle: tuple[float, float]
+) -> None:
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    np.testing.assert_array_equal(
+        world.backup(one_car(heading, obstacle)), np.float32([[-world.max_accel, 0.0]])
+    )
+    alone = CarWorld(n_agents=1, n_obstacles=0)
+    state = alone.make_state(np.array([[0.0, 0.0, 2.0, 0.3]]), np.zeros((1, 2)), np.zeros((0, 2)))
+    np.testing.assert_array_equal(alone.backup(state), np.float32([[-alone.max_accel, 0.0]]))
+
+
+def test_swerve_turns_from_the_nearest_robot_or_obstacle_ahead() -> None:
+    world = CarWorld(n_agents=3, n_obstacles=2)
+    state = world.make_state(
+        np.array(
+            [
+                [0.0, 0.0, 1.0, 0.0],  # car 0 at the origin heading +x
+                [0.4, -0.1, 0.5, math.pi / 2],  # car 1 ahead-right of car 0, heading +y
+                [-0.6, -0.6, 0.0, math.pi],  # car 2 behind everyone else, heading -x
+            ]
+        ),
+        np.zeros((3, 2)),
+        np.array([[0.6, 0.1], [-0.25, 0.05]]),
+    )
+    # Car 0: ahead are car 1 (0.41 away, right) and obstacle 0 (0.61, left); obstacle 1 is
+    # nearer (0.25) but behind. Car 1 (its left is -x): ahead are obstacle 0 (0.28, right)
+    # and car 0 (0.41, left). Car 2 (its left is -y): ahead is nothing (all have x > -0.6).
+    m = world.max_steer
+    want = np.float32([[-1.0, m], [-1.0, m], [-1.0, 0.0]])
+    np.testing.assert_array_equal(world.backup(state), want)
+    # With obstacle 0 moved up to (0.4, 0.9), car 1's nearest object ahead is car 0, on its
+    # left: it turns right. Car 0 still turns from car 1.
+    moved = eqx.tree_at(lambda s: s.obstacles, state, state.obstacles.at[0].set([0.4, 0.9]))
+    np.testing.assert_array_equal(world.backup(moved)[:, 1], np.float32([m, -m, 0.0]))
+
+
+@pytest.mark.parametrize("backup", BACKUP_POLICIES)
+def test_backup_always_brakes_fully_and_steers_by_the_policy(backup: str) -> None:
+    world = CarWorld(n_agents=5, n_obstacles=4, backup_policy=backup)
+    states = random_states(world, 21, 512)
+    actions = np.asarray(jax.jit(jax.vmap(world.backup))(states))
+    assert actions.shape == (512, 5, 2) and actions.dtype == np.float32
+    assert np.all(actions[..., 0] == -world.max_accel)
+    steer = actions[..., 1]
+    if backup == "brake":  # the paper's: exactly [-max_accel, 0] for every car
+        assert not steer.any()
+    else:
+        np.testing.assert_array_equal(np.abs(steer[steer != 0]), np.float32(world.max_steer))
+        assert 0.8 < np.mean(steer != 0) < 1 and 0.3 < np.mean(steer > 0) < 0.7
+
+
+def test_swerve_keeps_a_car_at_rest_where_it_is() -> None:
+    # At rest with an obstacle ahead-left, the swerve steers fully right, yet neither the
+    # position nor the heading changes (theta' = theta + v / L tan(steer) dt, v = 0).
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    state = one_car(0.7, (0.5, 0.6), speed=0.0)
+    assert world.backup(state)[0, 1] == -np.float32(world.max_steer)
+    agents = jax.lax.scan(
+        lambda s, _: (world.step(s, world.backup(s)), s.agents), state, None, length=50
+    )[1]
+    np.testing.assert_array_equal(agents, np.broadcast_to(state.agents, agents.shape))
+
+
+def test_backup_is_a_function_of_the_state_alone() -> None:
+    # The same state gives the same actions: called again, jitted, vmapped, or with the
+    # fields that are not the physical state (t, goals, the invalid-action flags) changed.
+    world = CarWorld(n_agents=4, n_obstacles=3)
+    states = random_states(world, 8, 16)
+    batched = np.asarray(jax.jit(jax.vmap(world.backup))(states))
+    assert np.any(batched[..., 1] != 0)
+    for b in (0, 7):
+        one = index(states, b)
+        other = CarState(
+            agents=one.agents,
+            goals=-one.goals,
+            obstacles=one.obstacles,
+            t=jnp.asarray(123, jnp.int32),
+            invalid_action=~one.invalid_action,
+        )
+        for got in (world.backup(one), jax.jit(world.backup)(one), world.backup(other)):
+            np.testing.assert_array_equal(got, batched[b])
+    brake = CarWorld(n_agents=4, n_obstacles=3, backup_policy="brake")
+    want = np.broadcast_to(np.float32([-brake.max_accel, 0.0]), (4, 2))
+    np.testing.assert_array_equal(brake.backup(index(states, 0)), want)
 
 
 # ----------------------------------------------------------------------------- safety

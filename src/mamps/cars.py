@@ -22,6 +22,7 @@ from jax import Array
 F32 = jnp.float32
 PLACEMENT_TRIES = 256
 """Rejection-sampling tries per placed object in `reset` (each succeeds with p >= 1/2)."""
+BackupName = Literal["brake", "swerve"]
 BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve")
 """The car world's backup policies by name (see `CarWorld.backup_policy`)."""
 PLACEMENT_DENSITY = 0.5
@@ -98,7 +99,7 @@ class CarWorld:
     observation_frame: Literal["body", "world"] = "body"
     """Frame of the relative vectors in `observe`: "body" (the car's own: ahead, left) or
     "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
-    backup_policy: Literal["brake", "swerve"] = "swerve"
+    backup_policy: BackupName = "swerve"
     """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
     "swerve" brakes as hard while steering fully away from the nearest robot or obstacle
     ahead, so a car stops turned away from what it was about to hit instead of facing it

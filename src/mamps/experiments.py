@@ -8,13 +8,13 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mamps.cars import CarState, CarWorld
+from mamps.cars import BackupName, CarState, CarWorld
 from mamps.episode import Episode, episode_keys, run_episodes
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
 from mamps.named import make_policy, make_shield
@@ -111,7 +111,10 @@ def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[f
 
 
 def write_trajectories(path: Path, world: CarWorld, run: Episode, method: str, policy: str) -> Path:
-    """Write one method's episodes as an .npz (positions, speeds, headings, actions, ...)."""
+    """Write one method's episodes as an .npz (positions, speeds, headings, actions, ...).
+
+    The file also names the method, the policy and the shield's backup (`world.backup_policy`).
+    """
     agents = np.concatenate([run.start.agents[:, None], run.steps.agents], axis=1)
     np.savez_compressed(
         path,
@@ -124,6 +127,7 @@ def write_trajectories(path: Path, world: CarWorld, run: Episode, method: str, p
         use_learned=run.steps.use_learned,
         method=np.asarray(method),
         policy=np.asarray(policy),
+        backup=np.asarray(world.backup_policy),
         robot_radius=np.asarray(world.robot_radius),
         obstacle_radius=np.asarray(world.obstacle_radius),
         dt=np.asarray(world.dt),
@@ -145,23 +149,38 @@ def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
-    """The results table: one line per (setting, policy, method)."""
+    """The results table: one line per (setting, policy, method).
+
+    Steps to goal is the mean over the agent-episodes that reached the goal ("nan" if none).
+    """
     lines = [
         "| setting | policy | method | Pr(safe) [95% CI] | Pr(safe), sampled | Pr(goal) [95% CI]"
-        " | mean return | backup frac. | checks/step | certified | latency median / p99 (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        " | Pr(stuck) [95% CI] | steps to goal | mean return | backup frac. | checks/step"
+        " | certified | latency median / p99 (us) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['agents']}A{r['obstacles']}O | {r['policy']} | {r['method']} "
-            f"| {r['pr_safe']:.3f} [{r['pr_safe_ci'][0]:.3f}, {r['pr_safe_ci'][1]:.3f}] "
-            f"| {r['pr_safe_sampled']:.3f} "
-            f"| {r['pr_goal']:.3f} [{r['pr_goal_ci'][0]:.3f}, {r['pr_goal_ci'][1]:.3f}] "
+            f"| {r['agents']}A{r['obstacles']}O | {r['policy']} | {_method_cell(r)} "
+            f"| {_with_ci(r, 'pr_safe')} | {r['pr_safe_sampled']:.3f} | {_with_ci(r, 'pr_goal')} "
+            f"| {_with_ci(r, 'pr_stuck')} | {r['mean_steps_to_goal']:.1f} "
             f"| {r['mean_return']:.1f} | {r['backup_fraction']:.3f} | {r['mean_iterations']:.2f} "
             f"| {r['certified_fraction']:.3f} "
             f"| {r['latency_us_median']:.0f} / {r['latency_us_p99']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _method_cell(row: dict[str, Any]) -> str:
+    """The method, with the backup it shields with ("mamps (swerve)"; "none" has none)."""
+    if row["method"] == "none" or "backup" not in row:
+        return str(row["method"])
+    return f"{row['method']} ({row['backup']})"
+
+
+def _with_ci(row: dict[str, Any], name: str) -> str:
+    lo, hi = row[name + "_ci"]
+    return f"{row[name]:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
 def _refuse_existing(paths: Sequence[Path | None], force: bool) -> None:
@@ -182,7 +201,7 @@ def evaluate_command(
     csv: Path | None = None,
     save_trajectories: Path | None = None,
     force: bool = False,
-    backup: Literal["brake", "swerve"] | None = None,
+    backup: BackupName | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate a policy under shields on paired episodes and print the metrics table.
 
@@ -255,21 +274,36 @@ def _trajectory_paths(path: Path | None, methods: Sequence[str]) -> dict[str, Pa
     return {m: path.with_name(f"{stem}_{m}.npz") for m in methods}
 
 
+LIVENESS_ARMS: tuple[tuple[str, BackupName, tuple[str, ...]], ...] = (
+    ("maddpg", "swerve", ("mamps",)),
+    ("maddpg-shielded", "swerve", ("none", "mamps")),
+)
+"""The rows beyond the paper's, per setting: (policy, backup, methods). The paper's policy
+under MAMPS with the swerve backup; the shield-trained policy under MAMPS and unshielded."""
+
+
 def reproduce_command(
     episodes: int = 500,
     out: Path = Path("results"),
     seed: int = 0,
     methods: str = ",".join(PAPER_METHODS),
     force: bool = False,
+    liveness: bool = True,
 ) -> Path:
     """Run the paper's experiment: four settings x methods with the shipped MADDPG policies.
+
+    The paper's rows use its straight braking backup ("brake"). With `liveness`, each setting
+    also gets the rows of `LIVENESS_ARMS`: the paper's policy under MAMPS with the swerve
+    backup, and the shipped shield-trained policy under MAMPS and without a shield.
 
     Args:
         episodes: Paired episodes per setting.
         out: Folder for results.json, results.md, episodes.csv, figures and GIFs.
         seed: Seed of the start states.
-        methods: Comma-separated methods (default: none, naive, mamps, exact).
+        methods: Comma-separated methods of the paper's rows (default: none, naive, mamps,
+            exact).
         force: Replace a non-empty output folder.
+        liveness: Add the swerve-backup and shield-trained rows.
     """
     from tqdm import tqdm
 
@@ -279,34 +313,43 @@ def reproduce_command(
     if out.exists() and any(out.iterdir()) and not force:
         raise SystemExit(f"refusing to overwrite the non-empty folder {out}; pass --force.")
     out.mkdir(parents=True, exist_ok=True)
+    arms: list[tuple[str, BackupName, tuple[str, ...]]] = [("maddpg", "brake", names)]
+    arms += LIVENESS_ARMS if liveness else ()
     summary: list[dict[str, Any]] = []
     per_episode: list[dict[str, Any]] = []
-    last_runs: dict[str, Episode] = {}
+    last_runs: dict[str, tuple[CarWorld, Episode]] = {}
     t0 = time.perf_counter()
     bar = tqdm(SETTINGS, desc="settings", unit="setting")
     for agents, obstacles in bar:
         bar.set_postfix_str(f"{agents}A{obstacles}O")
-        world = CarWorld(n_agents=agents, n_obstacles=obstacles)
-        rows, eps, runs = evaluate_setting(world, "maddpg", names, episodes, seed)
-        summary += rows
-        per_episode += eps
-        last_runs = runs
+        for policy, backup, arm_methods in arms:
+            world = CarWorld(n_agents=agents, n_obstacles=obstacles, backup_policy=backup)
+            rows, eps, runs = evaluate_setting(world, policy, arm_methods, episodes, seed)
+            summary += rows
+            per_episode += eps
+            for row in rows:
+                last_runs[figures.row_label(row)] = (world, runs[row["method"]])
     table = markdown_table(summary)
     print(table, end="")
     write_json(out / "results.json", summary)
     write_csv(out / "episodes.csv", per_episode)
+    command = f"mamps reproduce --episodes {episodes} --seed {seed}"
+    if not liveness:
+        command += " --no-liveness"
     (out / "results.md").write_text(
         f"# Results ({episodes} paired episodes per setting, seed {seed})\n\n"
-        f"Produced by `mamps reproduce --episodes {episodes} --seed {seed}` in "
-        f"{time.perf_counter() - t0:.0f} s.\n\n" + table
+        f"Produced by `{command}` in {time.perf_counter() - t0:.0f} s.\n\n" + table
     )
     figures.fig4(summary, out / "fig4_safety_goal.png")
     figures.fig3(out / "fig3_training_curves.png")
     figures.fig2(out / "fig2_naive_vs_mamps.png")
-    world = CarWorld(n_agents=SETTINGS[-1][0], n_obstacles=SETTINGS[-1][1])
-    for method, run in last_runs.items():
+    for label, (world, run) in last_runs.items():
         figures.episode_gif_from_run(
-            world, run, 0, out / f"episode_4a4o_{method}.gif", title=f"4A4O, MADDPG + {method}"
+            world,
+            run,
+            0,
+            out / f"episode_4a4o_{figures.file_label(label)}.gif",
+            title=f"4A4O, {label}",
         )
     print(f"results in {out}/")
     return out

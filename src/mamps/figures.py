@@ -24,11 +24,31 @@ METHOD_LABELS = {
 }
 
 
+def row_label(row: dict[str, Any]) -> str:
+    """A results row's legend label, such as "MADDPG+MAMPS (swerve)".
+
+    The paper's rows (the paper's policy, brake backup) keep the paper's names.
+    """
+    policy = {"maddpg": "MADDPG", "maddpg-shielded": "Shield-trained"}.get(
+        row["policy"], row["policy"]
+    )
+    method = METHOD_LABELS.get(row["method"], row["method"]).replace("MADDPG", policy)
+    backup = row.get("backup", "brake")
+    if row["method"] == "none" or (row["policy"] == "maddpg" and backup == "brake"):
+        return method
+    return f"{method} ({backup})"
+
+
+def file_label(label: str) -> str:
+    """A row label as a file name part: "MADDPG+MAMPS (swerve)" -> "maddpg_mamps_swerve"."""
+    return "_".join("".join(c if c.isalnum() else " " for c in label.lower()).split())
+
+
 def fig4(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Pr(safe) and Pr(reach goal) per setting and method, with 95% intervals."""
+    """Pr(safe) and Pr(reach goal) per setting and row label, with 95% intervals."""
     settings = list(dict.fromkeys(f"{r['agents']}A{r['obstacles']}O" for r in rows))
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    methods = list(dict.fromkeys(row_label(r) for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
     width = 0.8 / len(methods)
     x = np.arange(len(settings))
     for ax, metric, label in (
@@ -36,7 +56,7 @@ def fig4(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         (axes[1], "pr_goal", "Pr(reach goal)"),
     ):
         for k, method in enumerate(methods):
-            by = {f"{r['agents']}A{r['obstacles']}O": r for r in rows if r["method"] == method}
+            by = {f"{r['agents']}A{r['obstacles']}O": r for r in rows if row_label(r) == method}
             vals = np.array([by[s][metric] for s in settings])
             ci = np.array([by[s][metric + "_ci"] for s in settings])
             err = np.stack([vals - ci[:, 0], ci[:, 1] - vals])
@@ -46,7 +66,7 @@ def fig4(rows: Sequence[dict[str, Any]], path: Path) -> Path:
                 width,
                 yerr=err,
                 capsize=2,
-                label=METHOD_LABELS.get(method, method),
+                label=method,
             )
         ax.set_xticks(x, settings)
         ax.set_ylim(0, 1.05)

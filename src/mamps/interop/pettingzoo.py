@@ -1,7 +1,8 @@
 """A PettingZoo `ParallelEnv` over the car world: the numpy dict API for other MARL libraries.
 
 Dicts keyed by agent name exist only here; underneath, one jit-compiled function per world
-(and shield) advances the same `CarWorld.step` that the shield, trainer and evaluation use.
+(and shield) takes the same shielded step (`mamps.episode.shielded_step`) as the trainer and
+the evaluation.
 PettingZoo and Gymnasium are an optional extra (`pip install 'mamps[interop]'`) and are
 imported only when an environment is made.
 """
@@ -19,6 +20,7 @@ import numpy as np
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
+from mamps.episode import shielded_step
 
 if TYPE_CHECKING:
     from pettingzoo import ParallelEnv
@@ -36,7 +38,7 @@ class _Transition(eqx.Module):
     safe: Array  # (N,) bool: world.safe_step over the transition
     invalid_action: Array  # (N,) bool: the proposed action was not finite
     use_learned: Array  # (N,) bool: the shield kept the proposed action (True without one)
-    certified: Array  # () bool: the shield verified the result is recoverable
+    certified: Array  # () bool: the shield verified the result is recoverable (False without one)
     truncated: Array  # () bool
 
 
@@ -54,22 +56,16 @@ def _compiled(world: CarWorld, shield: str | None) -> tuple[Callable[..., Any], 
         return state, world.observe(state), world.reached(state), world.safe(state)
 
     def step(state: CarState, proposed: Array) -> _Transition:
-        if guard is None:
-            actions, use_learned = proposed, jnp.ones(world.n_agents, bool)
-            certified = jnp.asarray(True)
-        else:
-            actions, info = guard(state, proposed)
-            use_learned, certified = info.use_learned, info.certified
-        nxt = world.step(state, actions)
+        nxt, info = shielded_step(world, guard, state, proposed)
         return _Transition(
             state=nxt,
             obs=world.observe(nxt),
-            reward=world.reward(state, actions, nxt),
+            reward=world.reward(state, info.actions, nxt),
             reached=world.reached(nxt),
             safe=world.safe_step(state, nxt),
             invalid_action=nxt.invalid_action | ~jnp.all(jnp.isfinite(proposed), axis=-1),
-            use_learned=use_learned,
-            certified=jnp.asarray(certified, bool),
+            use_learned=info.use_learned,
+            certified=info.certified,
             truncated=world.truncated(nxt),
         )
 
@@ -81,8 +77,9 @@ class _CarParallelEnv:
 
     Agents are "agent_0" ... "agent_{N-1}". Observations are float32 Box(obs_dim,) rows of
     `CarWorld.observe`; actions Box([-max_accel, -max_steer], [max_accel, max_steer]) (values
-    outside are clipped by the world; a missing or non-finite action is replaced by the
-    brake-and-straight backup and reported in `infos[agent]["invalid_action"]`). Rewards are
+    outside are clipped by the world; a missing or non-finite action is replaced by straight
+    braking, or first by the world's backup (`CarWorld.backup_policy`) under a shield other
+    than "none", and reported in `infos[agent]["invalid_action"]`). Rewards are
     `CarWorld.reward`; nothing terminates; every agent is truncated after `episode_steps`.
     """
 
@@ -273,7 +270,8 @@ def pettingzoo_env(
             agent's action was replaced by the backup) and "certified".
         seed: Seed of the env's key stream (`reset(seed=...)` restarts it); None draws one.
         render_mode: None or "rgb_array".
-        **world_kwargs: Any other `CarWorld` field (episode_steps, safety, dt, ...).
+        **world_kwargs: Any other `CarWorld` field (episode_steps, safety, dt, ...);
+            `backup_policy` ("swerve" or "brake") is the shield's backup.
 
     Raises:
         ValueError: For an invalid world, shield method or render mode.

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Literal
 
-from mamps.cars import CarWorld
+from mamps.cars import BackupName, CarWorld
 from mamps.maddpg.config import preset as make_preset
 
 
@@ -26,7 +26,7 @@ def train_command(
     collision_weight: float | None = None,
     bonus_weight: float | None = None,
     bonus_radius: float | None = None,
-    backup: Literal["brake", "swerve"] = "swerve",
+    backup: BackupName = "swerve",
     shield: Literal["none", "naive", "mamps"] = "none",
     learn_from: Literal["executed", "proposed"] = "executed",
     intervention_weight: float = 0.0,

@@ -275,7 +275,10 @@ def train(
     state = load_train_state(out / CHECKPOINT, world, cfg) if resume else init_state(world, cfg)
     _write_config(out / CONFIG, world, cfg, resume)
     log = _Log(out, keep_until=int(state.env_steps) if resume else None)
-    iteration, evaluate = make_iteration(world, cfg), make_evaluator(world, cfg)
+    iteration, evaluate = (
+        make_iteration(world, cfg),
+        make_evaluator(world, training_shield(world, cfg)),
+    )
     keys = eval_keys(cfg.seed, cfg.eval_episodes)
     steps = int(state.env_steps)
     next_log, next_eval, next_ckpt = (

@@ -1,0 +1,150 @@
+"""Training under a shield: collection executes only shielded actions; no shield is unchanged."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mamps.cars import CarState, CarWorld
+from mamps.maddpg.config import TrainConfig
+from mamps.maddpg.train import init_state, make_iteration
+
+GOLDEN = dict(
+    hidden_width=8,
+    hidden_layers=1,
+    batch_size=4,
+    buffer_size=64,
+    n_envs=2,
+    rollout_steps=4,
+    updates_per_iter=2,
+    warmup_steps=8,
+    total_steps=16,
+    eval_episodes=2,
+)
+GOLDEN_DIGEST = "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c"
+"""SHA-256 of every array of the training state after 4 iterations of `GOLDEN`, computed with
+the trainer before shielded training existed (commit 2604eab)."""
+
+
+def _digest(state) -> str:
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(eqx.filter(state, eqx.is_array)):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        h.update(np.asarray(leaf).tobytes())
+    return h.hexdigest()
+
+
+def test_unshielded_training_is_bit_for_bit_what_it_was():
+    world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=5)
+    cfg = TrainConfig(**GOLDEN)
+    state, iteration = init_state(world, cfg), make_iteration(world, cfg)
+    for _ in range(4):
+        state, _ = iteration(state)
+    assert _digest(state) == GOLDEN_DIGEST
+
+
+# --------------------------------------------------------------------------- the buffer
+
+
+def _states(world: CarWorld, obs: np.ndarray) -> CarState:
+    """The world states behind a batch of joint observations (B, N, obs_dim)."""
+    v, cos, sin, p = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3:5]
+    theta = np.arctan2(sin, cos)
+    m = world.n_obstacles
+    rel = obs[:, 0, obs.shape[-1] - 2 * m :].reshape(-1, m, 2)  # agent 0's body frame
+    c0, s0 = cos[:, 0, None], sin[:, 0, None]
+    z = p[:, 0, None] + np.stack(
+        [c0 * rel[..., 0] - s0 * rel[..., 1], s0 * rel[..., 0] + c0 * rel[..., 1]], axis=-1
+    )
+    b, n = v.shape
+    return CarState(
+        agents=jnp.asarray(np.concatenate([p, v[..., None], theta[..., None]], -1), jnp.float32),
+        goals=jnp.zeros((b, n, 2), jnp.float32),
+        obstacles=jnp.asarray(z, jnp.float32),
+        t=jnp.zeros(b, jnp.int32),
+        invalid_action=jnp.zeros((b, n), bool),
+    )
+
+
+@pytest.fixture(scope="module")
+def crowded() -> CarWorld:
+    return CarWorld(n_agents=3, n_obstacles=3, arena_half_width=0.8, episode_steps=40)
+
+
+def _collected(world: CarWorld, **fields):
+    """The buffer after 4 iterations of uniformly random exploration (8 worlds x 16 steps)."""
+    cfg = TrainConfig(
+        **{**GOLDEN, "buffer_size": 512, "n_envs": 8, "rollout_steps": 16, "warmup_steps": 10_000},
+        **fields,
+    )
+    state, iteration = init_state(world, cfg), make_iteration(world, cfg)
+    for _ in range(4):
+        state, _ = iteration(state)
+    size = int(state.buffer.size)
+    return jax.tree.map(lambda a: np.asarray(a[:size]), state.buffer.data)
+
+
+def _swept_safe(world: CarWorld, data) -> np.ndarray:
+    judge = dataclasses.replace(world, safety="swept")
+    before, after = _states(world, data.obs), _states(world, data.next_obs)
+    return np.asarray(jax.vmap(judge.safe_step)(before, after))
+
+
+@pytest.fixture(scope="module")
+def buffers(crowded) -> dict:
+    """Buffers of the same exploration: executed (both backups), proposed + penalty, no shield."""
+    brake = dataclasses.replace(crowded, backup_policy="brake")
+    return {
+        "swerve": _collected(crowded, shield="mamps"),
+        "brake": _collected(brake, shield="mamps"),
+        "proposed": _collected(
+            crowded, shield="mamps", learn_from="proposed", intervention_weight=0.5
+        ),
+        "none": _collected(crowded),
+    }
+
+
+@pytest.mark.parametrize("backup", ["brake", "swerve"])
+def test_shielded_collection_executes_only_safe_shielded_actions(crowded, buffers, backup):
+    world = dataclasses.replace(crowded, backup_policy=backup)
+    data = buffers[backup]
+    assert _swept_safe(world, data).all()
+    # The stored (executed) actions are what moved the world: replaying them reproduces the
+    # next state.
+    before, after = _states(world, data.obs), _states(world, data.next_obs)
+    replay = jax.vmap(world.step)(before, jnp.asarray(data.actions))
+    np.testing.assert_allclose(np.asarray(replay.agents), np.asarray(after.agents), atol=2e-5)
+
+
+def test_unshielded_collection_of_the_same_worlds_collides(crowded, buffers):
+    # The property above could fail: without the shield, the same exploration is unsafe.
+    assert not _swept_safe(crowded, buffers["none"]).all()
+
+
+def test_proposals_and_the_intervention_penalty(crowded, buffers):
+    executed, proposed = buffers["swerve"], buffers["proposed"]
+    np.testing.assert_array_equal(proposed.obs, executed.obs)  # the same worlds were visited
+    replaced = np.any(proposed.actions != executed.actions, axis=-1)
+    assert replaced.any() and not replaced.all()
+    # Where the proposal was replaced, the executed action is the backup's full braking ...
+    np.testing.assert_array_equal(executed.actions[replaced][:, 0], -crowded.max_accel)
+    # ... and the penalty is charged exactly there.
+    np.testing.assert_allclose(proposed.rewards, executed.rewards - 0.5 * replaced, atol=1e-6)
+
+
+def test_shield_options_are_validated():
+    with pytest.raises(ValueError, match="shield='nosuch'"):
+        TrainConfig(shield="nosuch")
+    with pytest.raises(ValueError, match="learn_from"):
+        TrainConfig(shield="mamps", learn_from="both")
+    with pytest.raises(ValueError, match="intervention_weight"):
+        TrainConfig(shield="mamps", intervention_weight=-1.0)
+    with pytest.raises(ValueError, match="only apply when training under a shield"):
+        TrainConfig(intervention_weight=1.0)
