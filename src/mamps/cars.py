@@ -101,11 +101,17 @@ class CarWorld:
     "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
     backup_policy: BackupName = "swerve"
     """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
-    "swerve" brakes as hard while steering fully away from the nearest robot or obstacle
-    ahead, so a car stops turned away from what it was about to hit instead of facing it
-    (a car that cannot reverse and stops facing an obstacle can never move again). Both
-    brake at max_accel, so both stop within `recovery_horizon`, and both keep a car at rest
-    at rest. The default is "swerve" (measured in docs/shield.md); "brake" is the paper's."""
+    "swerve" steers fully away from the nearest robot or obstacle ahead while it brakes, so
+    a car stops turned away from what it was about to hit instead of facing it (a car that
+    cannot reverse and stops facing an obstacle can never move again). Both stop within
+    `recovery_horizon` and keep a car at rest at rest. The default is "swerve" (measured in
+    docs/shield.md); "brake" is the paper's."""
+    swerve_slow_speed: float = 1.0
+    """At or below this speed the swerve, while it steers, brakes at only
+    `swerve_decel_fraction` of max_accel, so that a slow car turns further before it stops."""
+    swerve_decel_fraction: float = 0.25
+    """Fraction of max_accel the swerve brakes with while steering at or below
+    `swerve_slow_speed` (1.0: always full braking)."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -132,7 +138,14 @@ class CarWorld:
         ):
             value = getattr(self, name)
             _check(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+        _check(
+            0 < self.swerve_decel_fraction <= 1,
+            "swerve_decel_fraction",
+            self.swerve_decel_fraction,
+            "in (0, 1]",
+        )
         for name in (
+            "swerve_slow_speed",
             "obstacle_radius",
             "goal_radius",
             "margin",
@@ -206,14 +219,22 @@ class CarWorld:
 
         Braking from max_speed takes ceil(max_speed / (max_accel dt)) Euler steps in float32
         (120 with the paper's numbers), so the rollout holds that many states plus the first
-        (121). Counted by running the float32 speed update, so rounding cannot fool it.
+        (121). Counted by running the float32 speed update, so rounding cannot fool it. The
+        swerve's slowest profile brakes fully down to `swerve_slow_speed` and then at
+        `swerve_decel_fraction` (40 + 160 steps with the defaults); one more state is added
+        when that fraction is below 1, in case XLA's fused multiply-add rounds the gentle
+        decrement down (241 states).
         """
         v, steps = np.float32(self.max_speed), 0
-        dv = np.float32(-self.max_accel) * np.float32(self.dt)
+        dt = np.float32(self.dt)
+        full = np.float32(-self.max_accel) * dt
+        gentle = np.float32(-self.max_accel * self.swerve_decel_fraction) * dt
+        slow = self.backup_policy == "swerve" and self.swerve_decel_fraction < 1
         while v > 0:
+            dv = gentle if slow and v <= np.float32(self.swerve_slow_speed) else full
             v = np.clip(v + dv, np.float32(0), np.float32(self.max_speed))
             steps += 1
-        return steps + 1
+        return steps + 1 + int(slow)
 
     # ----------------------------------------------------------------------------- states
 
@@ -402,16 +423,22 @@ class CarWorld:
     def backup(self, state: CarState) -> Array:
         """The backup policy's actions (N, 2), a function of the state alone.
 
-        "brake" (the paper's): full braking, zero steering. "swerve": full braking, with the
-        steering at its limit away from the nearest robot or obstacle centre ahead of the car
-        (forward component > 0 in its own frame; turning left when it lies dead ahead), and
-        straight when nothing is ahead. The speed falls by max_accel dt every step either
-        way, and a car at rest neither moves nor turns, so stable agents stay stable.
+        "brake" (the paper's): full braking, zero steering. "swerve": the steering at its
+        limit away from the nearest robot or obstacle centre ahead of the car (forward
+        component > 0 in its own frame; turning left when it lies dead ahead), straight when
+        nothing is ahead; full braking, except that a car at or below `swerve_slow_speed`
+        that steers brakes at `swerve_decel_fraction` of it, turning further before it
+        stops. The speed falls every step either way, and a car at rest neither moves nor
+        turns, so stable agents stay stable.
         """
         brake = jnp.broadcast_to(self._brake(), (self.n_agents, 2))
         if self.backup_policy == "brake":
             return brake
-        return brake.at[:, 1].set(self._swerve_steer(state))
+        steer = self._swerve_steer(state)
+        gentle = (steer != 0) & (state.speeds <= F32(self.swerve_slow_speed))
+        decel = F32(self.max_accel * self.swerve_decel_fraction)
+        accel = jnp.where(gentle, -decel, -F32(self.max_accel))
+        return jnp.stack([accel, steer], axis=-1)
 
     def _swerve_steer(self, state: CarState) -> Array:
         """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer."""
