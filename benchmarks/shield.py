@@ -89,7 +89,12 @@ def describe(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
 
 def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, count: int) -> float:
     """Median per-decision time of the literal NumPy Algorithm 1 (full-length checks)."""
-    cars = ref.Cars(world.n_agents, world.n_obstacles, swept=world.safety == "swept")
+    cars = ref.Cars(
+        world.n_agents,
+        world.n_obstacles,
+        swept=world.safety == "swept",
+        backup_policy=world.backup_policy,
+    )
     agents, obstacles = np.asarray(states.agents), np.asarray(states.obstacles)
     props = np.asarray(proposed)
     times = []
@@ -104,7 +109,12 @@ def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, cou
 def check_parity(world: CarWorld, states: CarState, proposed: jax.Array) -> int:
     """Decisions of the JAX shield and the literal transcription agree on every state."""
     actions, info = jax.jit(jax.vmap(Shield(world, "mamps")))(states, proposed)
-    cars = ref.Cars(world.n_agents, world.n_obstacles, swept=world.safety == "swept")
+    cars = ref.Cars(
+        world.n_agents,
+        world.n_obstacles,
+        swept=world.safety == "swept",
+        backup_policy=world.backup_policy,
+    )
     agents, props = np.asarray(states.agents), np.asarray(proposed)
     gens = [ref.mamps(cars, agents[i], props[i]) for i in range(len(props))]
     want = ref.decide(cars, gens, np.asarray(states.obstacles), world.recovery_horizon)
@@ -177,6 +187,10 @@ def main() -> None:
     for method in ("naive", "none"):
         m_med, m_p99 = decision_latency(Shield(world4, method), states4, proposed4, args.calls)
         table.add(f"{method} N=4 M=4, batch 1 (us)", f"{m_med:.1f} / {m_p99:.1f}")
+    brake4 = dataclasses.replace(world4, backup_policy="brake")
+    b_med, b_p99 = decision_latency(Shield(brake4, "mamps"), states4, proposed4, args.calls)
+    table.add("mamps N=4 M=4, the paper's brake backup (us)", f"{b_med:.1f} / {b_p99:.1f}", "",
+              f"the default ({world4.backup_policy}) takes {med / b_med:.2f}x as long")  # fmt: skip
 
     batch = 1024
     big4, bigprop4 = mid_episode_states(world4, episodes=64, steps=180, every=10, seed=1)

@@ -6,8 +6,9 @@ the benchmark compare the JAX shield with it decision for decision.
 - The car world (Section II, Appendix): Euler kinematic bicycle in float32, actions clipped,
   a non-finite action executed as the brake; safety with a margin, either at the samples or
   swept along each straight Euler segment (closed-form closest approach). The backup is the
-  paper's (full braking, straight) or, with `backup_policy="swerve"`, our extension: full
-  braking while steering fully away from the nearest robot or obstacle ahead.
+  paper's (full braking, straight) or, with `backup_policy="swerve"`, our extension: steering
+  fully away from the nearest robot or obstacle ahead while braking, fully, or at
+  `swerve_decel_fraction` of max_accel while it steers at or below `swerve_slow_speed`.
 - `is_recoverable`: Algorithm 2 line by line, with a leading batch axis so that many checks
   run at once. The safety test of step t is step safety (the segment from the previous state;
   for t = 0 the segment from the shield's current state), which is the paper's check at the
@@ -48,6 +49,8 @@ class Cars:
     obstacle_radius: float = 0.1
     margin: float = 0.02
     backup_policy: str = "brake"
+    swerve_slow_speed: float = 1.0
+    swerve_decel_fraction: float = 0.25
 
     # ---------------------------------------------------------------- dynamics f
 
@@ -73,8 +76,10 @@ class Cars:
 
         The swerve steers at -max_steer if the nearest robot or obstacle centre with a positive
         forward component in the car's frame (x ahead, y left) lies to its left, at +max_steer
-        if it lies to its right or dead ahead, and straight if nothing is ahead. Both keep a
-        car at rest at rest. `obstacles` (..., M, 2) is needed for the swerve only.
+        if it lies to its right or dead ahead, and straight if nothing is ahead. It brakes at
+        max_accel, except while it steers at a speed <= swerve_slow_speed, where it brakes at
+        swerve_decel_fraction * max_accel. Both keep a car at rest at rest. `obstacles`
+        (..., M, 2) is needed for the swerve only.
         """
         shape = agents.shape[:-1] + (2,)
         brake = np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
@@ -94,8 +99,11 @@ class Cars:
         nearest = np.argmin(d_sq, axis=-1)[..., None]
         side = np.take_along_axis(left, nearest, axis=-1)[..., 0]
         away = np.where(side > 0, F32(-self.max_steer), F32(self.max_steer))
-        steer = np.where(candidate.any(axis=-1), away, F32(0))
-        return np.stack([brake[..., 0], steer.astype(F32)], axis=-1)
+        steer = np.where(candidate.any(axis=-1), away, F32(0)).astype(F32)
+        slow = agents[..., 2] <= F32(self.swerve_slow_speed)
+        gentle = F32(-self.max_accel * self.swerve_decel_fraction)
+        accel = np.where((steer != 0) & slow, gentle, F32(-self.max_accel))
+        return np.stack([accel, steer], axis=-1)
 
     # ---------------------------------------------------------------- sets
 

@@ -44,7 +44,7 @@ def random_states(seed: int, n: int, m: int, count: int) -> dict[str, np.ndarray
     """
     cars = ref.Cars(n_agents=n, n_obstacles=m, swept=True)
     want = {True: count - count // 20, False: count // 20}
-    horizon = CarWorld().recovery_horizon
+    horizon = CarWorld(backup_policy="brake").recovery_horizon
     kept: dict[bool, list[dict[str, np.ndarray]]] = {True: [], False: []}
     for round_ in range(100):
         pool = _candidate_states(seed * 1000 + round_, n, m, count)
@@ -151,7 +151,7 @@ def run_reference(
 ) -> list:
     n, m = states["agents"].shape[1], states["obstacles"].shape[1]
     world = reference_cars(n, m, safety, backup)
-    horizon = CarWorld().recovery_horizon
+    horizon = CarWorld(backup_policy=backup).recovery_horizon  # the JAX shield's default
     gens = (
         algorithm(world, x, u, z)
         for x, u, z in zip(states["agents"], states["proposed"], states["obstacles"], strict=True)
@@ -340,7 +340,7 @@ def test_is_recoverable_early_exit_equals_full_length_and_reference(
     states = random_states(seed=7, n=n, m=m, count=300)
     batch = jax.vmap(as_state)(states["agents"], states["goals"], states["obstacles"])
     cars = reference_cars(n, m, safety, backup)
-    horizons = (1, 2, 60, 121)
+    horizons = tuple(sorted({1, 2, 60, 121, world.recovery_horizon}))  # 242 for the swerve
 
     def both(state: CarState) -> dict:
         return {
@@ -359,7 +359,7 @@ def test_is_recoverable_early_exit_equals_full_length_and_reference(
 
 
 def test_default_horizon_is_the_fewest_states_that_stop_a_car_at_max_speed() -> None:
-    world = CarWorld(n_agents=1, n_obstacles=0)
+    world = CarWorld(n_agents=1, n_obstacles=0, backup_policy="brake")
     assert world.recovery_horizon == 121  # 120 float32 braking steps from 3.0, plus x_0
     assert Shield(world).horizon == 121
     assert Shield(world, horizon=120).horizon == 120
@@ -369,6 +369,10 @@ def test_default_horizon_is_the_fewest_states_that_stop_a_car_at_max_speed() -> 
         _, info = Shield(world, horizon=horizon)(state, flat_out)
         assert bool(info.use_learned[0]) == kept
         assert bool(info.certified)
+    # The swerve's default horizon covers its slowest profile: full braking to
+    # swerve_slow_speed, then a quarter of it while steering (tests/test_world.py).
+    assert Shield(CarWorld(n_agents=1, n_obstacles=0)).horizon == 242
+    assert Shield(CarWorld(n_agents=1, n_obstacles=0, swerve_decel_fraction=1.0)).horizon == 121
 
 
 # --------------------------------------------------------------------------- Theorem 1
@@ -787,6 +791,7 @@ def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     assert shield.check_system(world, states) == {"states": 512, "agent_states": 2048}
     steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
     if backup == "swerve":
+        assert world.recovery_horizon == 242  # check_system's default horizon
         assert np.mean(steering != 0) > 0.5  # most of the cars have something ahead
     else:
         assert not steering.any()
@@ -803,7 +808,7 @@ def test_check_system_passes_the_line() -> None:
 class ShortHorizon(CarWorld):
     @property
     def recovery_horizon(self) -> int:
-        return 60  # braking from 3.0 takes 120 steps
+        return 60  # braking from 3.0 takes 120 steps (under the brake)
 
 
 class StableAnywhere(Line):
@@ -827,7 +832,7 @@ class WrongShape(Line):
 
 
 def test_check_system_names_each_broken_assumption() -> None:
-    world = ShortHorizon(n_agents=3, n_obstacles=2)
+    world = ShortHorizon(n_agents=3, n_obstacles=2, backup_policy="brake")
     with pytest.raises(ValueError, match=r"neither unsafe nor stable after 60 backup states"):
         shield.check_system(world, moving_car_states(world, 4, 64))
     shield.check_system(world, moving_car_states(world, 4, 64), horizon=121)  # long enough

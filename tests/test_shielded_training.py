@@ -148,3 +148,76 @@ def test_shield_options_are_validated():
         TrainConfig(shield="mamps", intervention_weight=-1.0)
     with pytest.raises(ValueError, match="only apply when training under a shield"):
         TrainConfig(intervention_weight=1.0)
+
+
+# --------------------------------------------------------------------------- runs and policies
+
+
+@pytest.fixture(scope="module")
+def shielded_run(tmp_path_factory):
+    from mamps.maddpg.run import train
+
+    out = tmp_path_factory.mktemp("shielded") / "run"
+    world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=20)
+    cfg = TrainConfig(**{**GOLDEN, "shield": "mamps", "intervention_weight": 0.1})
+    train(world, cfg, out, progress=False)
+    return out, world, cfg
+
+
+def test_a_shielded_run_records_its_shield_and_evaluates_under_it(shielded_run, tmp_path):
+    import csv
+    import json
+
+    from mamps.cli import main
+    from mamps.maddpg import checkpoint as ckpt
+
+    out, world, cfg = shielded_run
+    header, _ = ckpt.read_header(out / "policy.eqx")
+    assert header.train["shield"] == "mamps" and header.train["intervention_weight"] == 0.1
+    assert header.world["backup_policy"] == world.backup_policy
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["shield"] == "mamps"
+    with open(out / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    evaluated = [r for r in rows if r["eval_pr_goal"]]
+    assert evaluated and all(r["eval_intervention"] != "" for r in evaluated)
+    assert all(float(r["eval_pr_safe"]) == 1.0 for r in evaluated)  # evaluated under MAMPS
+    report = tmp_path / "rows.json"
+    main(["evaluate", "--policy", str(out), "--methods", "mamps", "--episodes", "2",
+          "--json", str(report)])  # fmt: skip
+    row = json.loads(report.read_text())["rows"][0]
+    assert row["trained_shield"] == "mamps" and row["backup"] == world.backup_policy
+
+
+SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
+
+
+@pytest.mark.parametrize(("n", "m"), SETTINGS)
+def test_shipped_shield_trained_policies_load_and_record_their_training(n, m):
+    import mamps
+    from mamps.maddpg import checkpoint as ckpt
+    from mamps.maddpg.policy import shipped_policy_path, shipped_world
+
+    header, _ = ckpt.read_header(shipped_policy_path(n, m, shielded=True))
+    assert header.train["shield"] == "mamps"
+    world = shipped_world(n, m, shielded=True)
+    assert (world.n_agents, world.n_obstacles) == (n, m)
+    assert world.backup_policy == header.world["backup_policy"]
+    shielded = jax.jit(mamps.load_policy(n, m, shielded=True))
+    plain = jax.jit(mamps.load_policy(n, m))
+    obs = world.observe(world.reset(jax.random.key(3)))
+    a, b = np.asarray(shielded(obs)), np.asarray(plain(obs))
+    assert a.shape == (n, 2) and np.all(np.isfinite(a)) and not np.array_equal(a, b)
+
+
+def test_maddpg_shielded_on_the_command_line(tmp_path):
+    import json
+
+    from mamps.cli import main
+
+    report = tmp_path / "rows.json"
+    main(["evaluate", "--agents", "3", "--obstacles", "3", "--policy", "maddpg-shielded",
+          "--methods", "none,mamps", "--episodes", "2", "--json", str(report)])  # fmt: skip
+    rows = json.loads(report.read_text())["rows"]
+    assert [r["trained_shield"] for r in rows] == ["mamps", "mamps"]
+    assert rows[1]["pr_safe"] == 1.0

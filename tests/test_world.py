@@ -138,6 +138,10 @@ def rollout(world: CarWorld, key: jax.Array, steps: int) -> CarState:
         ({"safety": "exact"}, "safety='exact'"),
         ({"backup_policy": "nosuch"}, "backup_policy='nosuch'"),
         ({"backup_policy": "Brake"}, "backup_policy='Brake' is invalid: it must be \"brake\" or"),
+        ({"swerve_decel_fraction": 0.0}, "swerve_decel_fraction=0.0 is invalid: it must be in"),
+        ({"swerve_decel_fraction": 1.5}, "swerve_decel_fraction=1.5"),
+        ({"swerve_decel_fraction": float("nan")}, "swerve_decel_fraction=nan"),
+        ({"swerve_slow_speed": -1.0}, "swerve_slow_speed=-1.0"),
         ({"episode_steps": 0}, "episode_steps=0"),
         ({"n_agents": 64, "n_obstacles": 16}, "arena_half_width=1.0"),
         ({"arena_half_width": 0.1}, "arena_half_width=0.1"),
@@ -485,11 +489,63 @@ def test_backup_keeps_a_stopped_car_still_and_stops_a_moving_one(backup: str) ->
         None,
         length=world.recovery_horizon,
     )[1]
-    # recovery_horizon states suffice for the car at max_speed to stop, and no fewer do.
-    assert world.recovery_horizon == 121
-    assert np.all(states[-1, :, 2] == 0) and states[-2, -1, 2] > 0
+    assert np.all(states[-1, :, 2] == 0)  # everyone at rest within recovery_horizon states
+    if backup == "brake":  # the paper's: the car at max_speed needs all 121, no fewer
+        assert world.recovery_horizon == 121 and states[-2, -1, 2] > 0
     # A car at rest stays where it is, heading unchanged.
     np.testing.assert_array_equal(states[:, 0], np.broadcast_to(states[0, 0], states[:, 0].shape))
+
+
+def test_recovery_horizon_counts_the_slowest_backup_profile() -> None:
+    # brake: 120 float32 steps from 3.0, plus x_0. The swerve's slowest profile brakes fully
+    # to swerve_slow_speed (80 steps) and then at a quarter of max_accel (160), plus x_0,
+    # plus one state for a fused multiply-add that rounds the gentle decrement down.
+    assert CarWorld().recovery_horizon == 242
+    assert CarWorld(backup_policy="brake").recovery_horizon == 121
+    assert CarWorld(swerve_decel_fraction=1.0).recovery_horizon == 121
+    assert CarWorld(backup_policy="brake", swerve_decel_fraction=0.1).recovery_horizon == 121
+
+
+def test_the_slowest_swerve_profile_stops_within_the_horizon() -> None:
+    # Always steering (as if something stayed ahead), through the world's own jitted step:
+    # the car at max_speed is at rest at state 240, which the horizon covers with one to spare.
+    world = CarWorld(n_agents=1, n_obstacles=0)
+    state = world.make_state(
+        np.array([[0.0, 0.0, world.max_speed, 0.0]]), np.zeros((1, 2)), np.zeros((0, 2))
+    )
+    gentle = np.float32(world.max_accel * world.swerve_decel_fraction)
+
+    def body(s: CarState, _: None) -> tuple[CarState, jax.Array]:
+        slow = s.speeds <= np.float32(world.swerve_slow_speed)
+        accel = jnp.where(slow, -gentle, -np.float32(world.max_accel))
+        return world.step(s, jnp.stack([accel, jnp.full(1, world.max_steer)], -1)), s.speeds[0]
+
+    speeds = np.asarray(
+        jax.jit(lambda s: jax.lax.scan(body, s, None, world.recovery_horizon))(state)[1]
+    )
+    assert speeds[world.recovery_horizon - 2] == 0 and speeds[world.recovery_horizon - 3] > 0
+    assert np.sum((speeds > 0) & (speeds <= world.swerve_slow_speed)) == 160
+    np.testing.assert_array_equal(speeds[world.recovery_horizon - 2 :], 0)
+
+
+def test_swerve_stops_a_car_at_max_speed_heading_at_a_far_obstacle() -> None:
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    state = world.make_state(
+        np.array([[-0.9, 0.0, world.max_speed, 0.0]]), np.zeros((1, 2)), np.array([[0.9, 0.0]])
+    )
+    assert world.backup(state)[0, 1] == np.float32(world.max_steer)  # dead ahead: left
+
+    def body(s: CarState, _: None) -> tuple[CarState, tuple[jax.Array, jax.Array]]:
+        action = world.backup(s)
+        return world.step(s, action), (s.agents[0], action[0])
+
+    run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=world.recovery_horizon)[1])
+    agents, actions = (np.asarray(a) for a in run(state))
+    assert agents[-1, 2] == 0 and np.all(agents[-1] == agents[-2])
+    gap = np.linalg.norm(agents[:, :2] - np.float32([0.9, 0.0]), axis=-1)
+    assert np.all(gap > world.obstacle_clearance)
+    # it turned away at speed and then braked fully, straight, with nothing ahead
+    assert np.all(actions[agents[:, 2] > world.swerve_slow_speed, 0] == -world.max_accel)
 
 
 def one_car(heading: float, obstacle: tuple[float, float], speed: float = 1.0) -> CarState:
@@ -519,8 +575,40 @@ def test_swerve_steers_fully_away_from_the_object_ahead(
 ) -> None:
     world = CarWorld(n_agents=1, n_obstacles=1)
     assert world.backup_policy == "swerve"  # the default
-    action = np.asarray(world.backup(one_car(heading, obstacle)))
-    np.testing.assert_array_equal(action, np.float32([[-world.max_accel, side * world.max_steer]]))
+    for speed, accel in ((2.0, -1.0), (1.0, -0.25)):  # full above swerve_slow_speed, gentle at it
+        action = np.asarray(world.backup(one_car(heading, obstacle, speed)))
+        np.testing.assert_array_equal(action, np.float32([[accel, side * world.max_steer]]))
+
+
+@pytest.mark.parametrize(
+    ("speed", "gentle"),
+    [
+        (3.0, False),
+        (float(np.nextafter(np.float32(1.0), np.float32(2.0))), False),  # one ulp above
+        (1.0, True),  # exactly swerve_slow_speed: gentle
+        (0.3, True),
+        (0.0, True),  # at rest: gentle, but nothing moves (see the test below)
+    ],
+)
+def test_swerve_brakes_gently_while_it_steers_at_or_below_the_slow_speed(
+    speed: float, gentle: bool
+) -> None:
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    assert (world.swerve_slow_speed, world.swerve_decel_fraction) == (1.0, 0.25)
+    accel = -np.float32(world.max_accel * world.swerve_decel_fraction) if gentle else -1.0
+    ahead = world.backup(one_car(0.0, (0.5, 0.2), speed))
+    np.testing.assert_array_equal(ahead, np.float32([[accel, -world.max_steer]]))
+    behind = world.backup(one_car(0.0, (-0.5, 0.2), speed))  # nothing ahead: straight, full
+    np.testing.assert_array_equal(behind, np.float32([[-world.max_accel, 0.0]]))
+    # a fraction of 1 is the swerve of full braking; other values scale the gentle braking
+    for fraction in (1.0, 0.5):
+        other = CarWorld(n_agents=1, n_obstacles=1, swerve_decel_fraction=fraction)
+        got = other.backup(one_car(0.0, (0.5, -0.2), speed))
+        want = -np.float32(fraction) if gentle else -1.0
+        np.testing.assert_array_equal(got, np.float32([[want, world.max_steer]]))
+    slower = CarWorld(n_agents=1, n_obstacles=1, swerve_slow_speed=0.5)
+    want = accel if speed <= 0.5 else -1.0
+    np.testing.assert_array_equal(slower.backup(one_car(0.0, (0.5, 0.2), speed))[0, 0], want)
 
 
 @pytest.mark.parametrize(
@@ -556,8 +644,9 @@ def test_swerve_turns_from_the_nearest_robot_or_obstacle_ahead() -> None:
     # Car 0: ahead are car 1 (0.41 away, right) and obstacle 0 (0.61, left); obstacle 1 is
     # nearer (0.25) but behind. Car 1 (its left is -x): ahead are obstacle 0 (0.28, right)
     # and car 0 (0.41, left). Car 2 (its left is -y): ahead is nothing (all have x > -0.6).
+    # Cars 0 and 1 steer at speeds <= swerve_slow_speed: gentle braking; car 2 brakes fully.
     m = world.max_steer
-    want = np.float32([[-1.0, m], [-1.0, m], [-1.0, 0.0]])
+    want = np.float32([[-0.25, m], [-0.25, m], [-1.0, 0.0]])
     np.testing.assert_array_equal(world.backup(state), want)
     # With obstacle 0 moved up to (0.4, 0.9), car 1's nearest object ahead is car 0, on its
     # left: it turns right. Car 0 still turns from car 1.
@@ -566,26 +655,30 @@ def test_swerve_turns_from_the_nearest_robot_or_obstacle_ahead() -> None:
 
 
 @pytest.mark.parametrize("backup", BACKUP_POLICIES)
-def test_backup_always_brakes_fully_and_steers_by_the_policy(backup: str) -> None:
+def test_backup_brakes_by_its_rule_and_steers_by_the_policy(backup: str) -> None:
     world = CarWorld(n_agents=5, n_obstacles=4, backup_policy=backup)
     states = random_states(world, 21, 512)
     actions = np.asarray(jax.jit(jax.vmap(world.backup))(states))
     assert actions.shape == (512, 5, 2) and actions.dtype == np.float32
-    assert np.all(actions[..., 0] == -world.max_accel)
-    steer = actions[..., 1]
+    accel, steer = actions[..., 0], actions[..., 1]
     if backup == "brake":  # the paper's: exactly [-max_accel, 0] for every car
-        assert not steer.any()
-    else:
-        np.testing.assert_array_equal(np.abs(steer[steer != 0]), np.float32(world.max_steer))
-        assert 0.8 < np.mean(steer != 0) < 1 and 0.3 < np.mean(steer > 0) < 0.7
+        assert np.all(accel == -world.max_accel) and not steer.any()
+        return
+    np.testing.assert_array_equal(np.abs(steer[steer != 0]), np.float32(world.max_steer))
+    assert 0.8 < np.mean(steer != 0) < 1 and 0.3 < np.mean(steer > 0) < 0.7
+    # full braking, except while steering at or below swerve_slow_speed: a quarter of it
+    gentle = (steer != 0) & (np.asarray(states.speeds) <= np.float32(world.swerve_slow_speed))
+    np.testing.assert_array_equal(accel, np.where(gentle, np.float32(-0.25), np.float32(-1.0)))
+    assert 0.2 < np.mean(gentle) < 0.5
 
 
 def test_swerve_keeps_a_car_at_rest_where_it_is() -> None:
-    # At rest with an obstacle ahead-left, the swerve steers fully right, yet neither the
-    # position nor the heading changes (theta' = theta + v / L tan(steer) dt, v = 0).
+    # At rest with an obstacle ahead-left, the swerve steers fully right (braking gently), yet
+    # neither the position nor the heading changes (theta' = theta + v / L tan(steer) dt, v = 0).
     world = CarWorld(n_agents=1, n_obstacles=1)
     state = one_car(0.7, (0.5, 0.6), speed=0.0)
-    assert world.backup(state)[0, 1] == -np.float32(world.max_steer)
+    gentle = -np.float32(world.max_accel * world.swerve_decel_fraction)
+    np.testing.assert_array_equal(world.backup(state), [[gentle, -np.float32(world.max_steer)]])
     agents = jax.lax.scan(
         lambda s, _: (world.step(s, world.backup(s)), s.agents), state, None, length=50
     )[1]

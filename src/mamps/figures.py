@@ -130,7 +130,7 @@ def fig2(path: Path, lookahead: int = 60) -> Path:
     from mamps.scenarios import fig2_actions, fig2_state
     from mamps.shield import Shield
 
-    world = CarWorld(n_agents=3, n_obstacles=3)
+    world = CarWorld(n_agents=3, n_obstacles=3, backup_policy="brake")  # the paper's figure
     state, learned = fig2_state(world), fig2_actions(world)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
     panels: list[tuple[str, Any, np.ndarray | None]] = [

@@ -64,12 +64,14 @@ LOG_EVERY = 10_000
 """Environment steps between rows of training metrics."""
 
 
-def make_evaluator(world: CarWorld, cfg: TrainConfig) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
-    """A jitted `(actors, keys) -> EvalResult` over held-out episodes, under the run's shield.
+def make_evaluator(
+    world: CarWorld, shield: Any = None
+) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
+    """A jitted `(actors, keys) -> EvalResult` over held-out episodes, under `shield`.
 
-    A run trained under a shield is evaluated (and its best policy chosen) under that shield.
+    `train` passes the run's own shield (`training_shield`), so a run trained under a shield
+    is evaluated, and its best policy chosen, under that shield.
     """
-    shield = training_shield(world, cfg)
 
     @eqx.filter_jit
     def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
