@@ -221,9 +221,9 @@ class CarWorld:
         (120 with the paper's numbers), so the rollout holds that many states plus the first
         (121). Counted by running the float32 speed update, so rounding cannot fool it. The
         swerve's slowest profile brakes fully down to `swerve_slow_speed` and then at
-        `swerve_decel_fraction` (40 + 160 steps with the defaults); one more state is added
+        `swerve_decel_fraction` (80 + 160 steps with the defaults); one more state is added
         when that fraction is below 1, in case XLA's fused multiply-add rounds the gentle
-        decrement down (241 states).
+        decrement down (242 states).
         """
         v, steps = np.float32(self.max_speed), 0
         dt = np.float32(self.dt)
