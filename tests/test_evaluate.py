@@ -335,10 +335,14 @@ def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backu
     assert {"agents_stuck", "steps_to_goal_sum"} <= set(episodes[0])
     data = np.load(paths["npz"])
     assert str(data["backup"]) == backup
-    # The backup's actions are the chosen backup's: straight braking, or braking with a swerve.
+    # The backup's actions are the chosen backup's: straight full braking, or braking (gently
+    # while it steers slowly) with a swerve.
+    world = CarWorld(2, 1)
     backup_actions = data["actions"][~data["use_learned"]]
     assert len(backup_actions) > 0  # the adversarial policy needs the shield
-    np.testing.assert_array_equal(backup_actions[:, 0], -CarWorld(2, 1).max_accel)
+    gentle = -world.max_accel * world.swerve_decel_fraction
+    allowed = [-world.max_accel] if backup == "brake" else [-world.max_accel, gentle]
+    assert np.isin(backup_actions[:, 0], np.float32(allowed)).all()
     swerved = np.any(backup_actions[:, 1] != 0)
     assert swerved == (backup == "swerve")
 
@@ -355,15 +359,27 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
         "fig4_safety_goal.png",
         "fig3_training_curves.png",
         "fig2_naive_vs_mamps.png",
-        "episode_4a4o_none.gif",
-        "episode_4a4o_mamps.gif",
+        "episode_4a4o_maddpg.gif",  # the paper's rows: MADDPG, MADDPG+MAMPS (brake)
+        "episode_4a4o_maddpg_mamps.gif",
+        "episode_4a4o_maddpg_mamps_swerve.gif",  # the liveness rows
+        "episode_4a4o_shield_trained.gif",
+        "episode_4a4o_shield_trained_mamps_swerve.gif",
     }
     assert expected <= names
     rows = json.loads((out / "results.json").read_text())["rows"]
-    assert {(r["agents"], r["obstacles"], r["method"]) for r in rows} == {
-        (a, o, m) for a, o in ((3, 3), (3, 4), (4, 3), (4, 4)) for m in ("none", "mamps")
+    settings = ((3, 3), (3, 4), (4, 3), (4, 4))
+    arms = {
+        ("maddpg", "none", "brake"),
+        ("maddpg", "mamps", "brake"),
+        ("maddpg", "mamps", "swerve"),
+        ("maddpg-shielded", "none", "swerve"),
+        ("maddpg-shielded", "mamps", "swerve"),
     }
-    assert all(r["policy"] == "maddpg" for r in rows)
+    assert {(r["agents"], r["obstacles"], r["policy"], r["method"], r["backup"]) for r in rows} == {
+        (a, o, *arm) for a, o in settings for arm in arms
+    }
+    trained = {r["policy"]: r["trained_shield"] for r in rows}
+    assert trained == {"maddpg": "none", "maddpg-shielded": "mamps"}
     assert all(r["pr_safe"] == 1.0 for r in rows if r["method"] == "mamps")
     with pytest.raises(SystemExit, match="overwrite"):
         reproduce_command(episodes=2, out=out)
