@@ -72,8 +72,9 @@ def fig4(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         ax.set_ylim(0, 1.05)
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
-    axes[1].legend(loc="lower left", fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06 * (1 + (len(labels) - 1) // 4), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
