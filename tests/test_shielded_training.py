@@ -133,8 +133,11 @@ def test_proposals_and_the_intervention_penalty(crowded, buffers):
     np.testing.assert_array_equal(proposed.obs, executed.obs)  # the same worlds were visited
     replaced = np.any(proposed.actions != executed.actions, axis=-1)
     assert replaced.any() and not replaced.all()
-    # Where the proposal was replaced, the executed action is the backup's full braking ...
-    np.testing.assert_array_equal(executed.actions[replaced][:, 0], -crowded.max_accel)
+    # Where the proposal was replaced, the executed action is the swerve's braking (full, or
+    # gentle while it steers slowly) ...
+    gentle = -crowded.max_accel * crowded.swerve_decel_fraction
+    braking = np.float32([-crowded.max_accel, gentle])
+    assert np.isin(executed.actions[replaced][:, 0], braking).all()
     # ... and the penalty is charged exactly there.
     np.testing.assert_allclose(proposed.rewards, executed.rewards - 0.5 * replaced, atol=1e-6)
 
