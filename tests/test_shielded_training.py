@@ -14,19 +14,10 @@ import pytest
 from mamps.cars import CarState, CarWorld
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.train import init_state, make_iteration
+from test_maddpg import TINY
 
-GOLDEN = dict(
-    hidden_width=8,
-    hidden_layers=1,
-    batch_size=4,
-    buffer_size=64,
-    n_envs=2,
-    rollout_steps=4,
-    updates_per_iter=2,
-    warmup_steps=8,
-    total_steps=16,
-    eval_episodes=2,
-)
+GOLDEN = {**TINY, "warmup_steps": 8}
+"""test_maddpg's tiny trainer, with a warm-up that ends inside the 4 iterations."""
 GOLDEN_DIGEST = "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c"
 """SHA-256 of every array of the training state after 4 iterations of `GOLDEN`, computed with
 the trainer before shielded training existed (commit 2604eab)."""
