@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mamps import CarState, CarWorld
-from mamps.cars import BACKUP_POLICIES, PLACEMENT_DENSITY, _segment_within
+from mamps.cars import BACKUP_POLICIES, PLACEMENT_DENSITY
+from mamps.geometry import segment_within as _segment_within
 
 # ----------------------------------------------------------------------------- helpers
 

@@ -19,7 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from mamps.geometry import pairwise, segment_within
+
 F32 = jnp.float32
+BROAD_PHASE_MIN_AGENTS = 64
+"""Agents from which `broad_phase="auto"` turns the braking broad phase on."""
 PLACEMENT_TRIES = 256
 """Rejection-sampling tries per placed object in `reset` (each succeeds with p >= 1/2)."""
 BackupName = Literal["brake", "swerve"]
@@ -112,6 +116,14 @@ class CarWorld:
     swerve_decel_fraction: float = 0.25
     """Fraction of max_accel the swerve brakes with while steering at or below
     `swerve_slow_speed` (1.0: always full braking)."""
+    broad_phase: Literal["auto", "on", "off"] = "auto"
+    """The shield's exact broad phase for the "brake" backup (`mamps.braking`): "on", "off"
+    (the dense test of every pair at every rollout step), or "auto": on from
+    BROAD_PHASE_MIN_AGENTS agents. The decisions are the same either way; "on" needs
+    backup_policy="brake" (the swerve's rollouts depend on the other cars)."""
+    pair_capacity: int | None = None
+    """Slots of the broad phase's candidate pair list (None: 4 (N + M)). A decision whose
+    pairs do not fit runs the dense test instead (never a truncated list)."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -168,6 +180,25 @@ class CarWorld:
             "backup_policy",
             self.backup_policy,
             " or ".join(f'"{b}"' for b in BACKUP_POLICIES),
+        )
+        _check(
+            self.broad_phase in ("auto", "on", "off"),
+            "broad_phase",
+            self.broad_phase,
+            '"auto", "on" or "off"',
+        )
+        _check(
+            self.broad_phase != "on" or self.backup_policy == "brake",
+            "broad_phase",
+            self.broad_phase,
+            '"auto" or "off" with backup_policy="swerve" (the broad phase serves "brake")',
+        )
+        _check(
+            self.pair_capacity is None
+            or (isinstance(self.pair_capacity, int) and self.pair_capacity >= 1),
+            "pair_capacity",
+            self.pair_capacity,
+            "None or an integer >= 1",
         )
         _check(
             self.observation_frame in ("body", "world"),
@@ -444,7 +475,7 @@ class CarWorld:
         """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer."""
         _, mask = self._clearances()
         p, th = state.positions, state.headings
-        dx, dy = _pairwise(jnp.concatenate([p, state.obstacles]), p)  # (N + M, N): j - i
+        dx, dy = pairwise(jnp.concatenate([p, state.obstacles]), p)  # (N + M, N): j - i
         dx, dy = dx.T, dy.T  # (N, N + M): object j relative to car i, world frame
         sin, cos = (a[:, None] for a in _sincos(th))
         ahead = cos * dx + sin * dy
@@ -483,7 +514,7 @@ class CarWorld:
         """(N, N + M) bool: agent i is closer than the clearance to agent j / obstacle k."""
         clear_sq, mask = self._clearances()
         p = state.positions
-        dx, dy = _pairwise(p, jnp.concatenate([p, state.obstacles]))
+        dx, dy = pairwise(p, jnp.concatenate([p, state.obstacles]))
         return (dx * dx + dy * dy < clear_sq) & mask
 
     def safe(self, state: CarState) -> Array:
@@ -503,9 +534,9 @@ class CarWorld:
             return self.safe(next_state)
         clear_sq, mask = self._clearances()
         p0, p1, z = state.positions, next_state.positions, state.obstacles
-        rel0 = _pairwise(p0, jnp.concatenate([p0, z]))
-        rel1 = _pairwise(p1, jnp.concatenate([p1, z]))
-        return ~jnp.any(_segment_within(*rel0, *rel1, clear_sq) & mask, axis=1)
+        rel0 = pairwise(p0, jnp.concatenate([p0, z]))
+        rel1 = pairwise(p1, jnp.concatenate([p1, z]))
+        return ~jnp.any(segment_within(*rel0, *rel1, clear_sq) & mask, axis=1)
 
     def stable(self, state: CarState) -> Array:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""
@@ -520,6 +551,28 @@ class CarWorld:
         """
         ok = self.safe_step(state, next_state)
         return ok, ok & (next_state.speeds == 0)
+
+    def recovery_check(
+        self, state: CarState, first_actions: Array, horizon: int
+    ) -> tuple[Callable[[Array], Array], Array] | None:
+        """The shield's optional fast recoverability check (see `mamps.system`), or None.
+
+        With the "brake" backup and the broad phase on, `mamps.braking.recovery_check`:
+        both first actions' trajectories once per decision, then a lookup per configuration;
+        None otherwise (the shield runs its generic rollout).
+        """
+        if not self.uses_broad_phase:
+            return None
+        from mamps import braking
+
+        return braking.recovery_check(self, state, first_actions, horizon)
+
+    @property
+    def uses_broad_phase(self) -> bool:
+        """Whether the shield's checks go through the braking broad phase."""
+        if self.broad_phase == "auto":
+            return self.backup_policy == "brake" and self.n_agents >= BROAD_PHASE_MIN_AGENTS
+        return self.broad_phase == "on"
 
     def reached(self, state: CarState) -> Array:
         """bool[N]: d(p_i, g_i) <= r_robot + r_goal."""
@@ -658,34 +711,6 @@ def _sincos(x: Array) -> tuple[Array, Array]:
     s, c = _sincos_poly(x)
     ok = jnp.abs(x) <= SINCOS_LIMIT
     return jnp.where(ok, s, jnp.sin(x)), jnp.where(ok, c, jnp.cos(x))
-
-
-def _pairwise(a: Array, b: Array) -> tuple[Array, Array]:
-    """The x and y components of a_i - b_j, each (len(a), len(b)).
-
-    Kept as separate component arrays (no trailing axis of size 2), so that XLA fuses the
-    distance tests into a few elementwise kernels.
-    """
-    return a[:, 0, None] - b[None, :, 0], a[:, 1, None] - b[None, :, 1]
-
-
-def _segment_within(
-    x0: Array, y0: Array, x1: Array, y1: Array, clear_sq: Array | np.ndarray
-) -> Array:
-    """Whether r(s) = (x0, y0) + s ((x1, y1) - (x0, y0)) has |r(s)|^2 < clear_sq for an s in [0, 1].
-
-    This is the closed-form closest approach of a relative motion that is linear in time over
-    one Euler step. The interior minimum is |r0 x d|^2 / |d|^2 (r0 the start, d the
-    displacement), reached when 0 < -r0.d < |d|^2; it is compared without a division. The
-    endpoint tests are the ones `safe` makes, so that swept-safe implies sampled-safe bit for
-    bit.
-    """
-    dx, dy = x1 - x0, y1 - y0
-    dd = dx * dx + dy * dy
-    b = x0 * dx + y0 * dy
-    cross = x0 * dy - y0 * dx
-    interior = (b < 0) & (b > -dd) & (cross * cross < clear_sq * dd)
-    return interior | (x0 * x0 + y0 * y0 < clear_sq) | (x1 * x1 + y1 * y1 < clear_sq)
 
 
 def _check(ok: bool, name: str, value: object, want: str) -> None:

@@ -126,17 +126,69 @@ def _check(
     finite: Array,
     use_learned: Array,
     horizon: int,
+    run: Array | None = None,
 ) -> Array:
     """The per-agent eta = IsRecoverable(f^(pi_b)(x)) for b = `use_learned`, step included.
 
     An agent with a non-finite proposed action is simulated with its backup action and, where
-    b keeps it learned, reported irrecoverable.
+    b keeps it learned, reported irrecoverable. With `run` (a bool array) False, the checks
+    are skipped and every agent reads irrecoverable: the executed step's check is a loop of
+    at most one iteration and the rollout then has no undecided agent, so a skipped check
+    costs one `step`, also where `run` is batched under `vmap` (where `lax.cond` would run
+    both branches).
     """
     learned = use_learned & finite
     actions = jnp.where(learned[:, None], proposed, backup)
     nxt = system.step(state, actions)
-    eta = _rollout(system, nxt, *step_checks(system, state, nxt), horizon)
+    if run is None:
+        ok, ok_stable = step_checks(system, state, nxt)
+    else:
+        none = jnp.zeros(system.n_agents, bool)
+
+        def first(c: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
+            return (jnp.asarray(True), *step_checks(system, state, nxt))
+
+        _, ok, ok_stable = jax.lax.while_loop(
+            lambda c: run & ~c[0], first, (jnp.asarray(False), none, none)
+        )
+    eta = _rollout(system, nxt, ok, ok_stable, horizon)
     return eta & (finite | ~use_learned)
+
+
+def _checker(
+    system: MultiAgentSystem,
+    state: State,
+    proposed: Array,
+    backup: Array,
+    finite: Array,
+    horizon: int,
+) -> Callable[[Array], Array]:
+    """`b -> _check(..., b, ...)`, through the system's `recovery_check` where it has one.
+
+    The system's check is used where it reports itself complete for this state; elsewhere,
+    and for systems without one, the generic rollout runs (skipped, not merely discarded,
+    where the fast check is complete: see `_check`'s `run`).
+    """
+
+    def generic(use_learned: Array) -> Array:
+        return _check(system, state, proposed, backup, finite, use_learned, horizon)
+
+    fast = getattr(system, "recovery_check", None)
+    made = None
+    if fast is not None:
+        made = fast(state, jnp.where(finite[:, None], proposed, backup), horizon)
+    if made is None:
+        return generic
+    check, complete = made
+
+    def checked(use_learned: Array) -> Array:
+        fallback = _check(
+            system, state, proposed, backup, finite, use_learned, horizon, run=~complete
+        )
+        eta = jnp.where(complete, check(use_learned) & (finite | ~use_learned), fallback)
+        return eta
+
+    return checked
 
 
 # --------------------------------------------------------------------------- methods
@@ -178,13 +230,14 @@ def _search(
     loop ends after at most N + 1 checks.
     """
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
+    check = _checker(system, state, proposed, backup, finite, horizon)
     n = system.n_agents
 
     def cond(s: _Search) -> Array:
         return ~s.done & (s.iterations <= n)  # the bound is implied; it is kept as a guard
 
     def body(s: _Search) -> _Search:
-        eta = _check(system, state, proposed, backup, finite, s.use_learned, horizon)
+        eta = check(s.use_learned)
         certified = jnp.all(eta)
         done = certified | ~jnp.any(s.use_learned)
         b = jnp.where(done, s.use_learned, refine(s.use_learned, eta))
@@ -248,7 +301,7 @@ def none(
     """No shield: the proposed actions unchanged; `info` reports what one check would say."""
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
     use_learned = jnp.ones(system.n_agents, bool)
-    eta = _check(system, state, proposed, backup, finite, use_learned, horizon)
+    eta = _checker(system, state, proposed, backup, finite, horizon)(use_learned)
     return proposed, ShieldInfo(
         use_learned=use_learned,
         recoverable=eta,
@@ -281,7 +334,7 @@ def exact(
     """
     configs = jnp.asarray(exact_configurations(system.n_agents))
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
-    etas = jax.vmap(lambda b: _check(system, state, proposed, backup, finite, b, horizon))(configs)
+    etas = jax.vmap(_checker(system, state, proposed, backup, finite, horizon))(configs)
     ok = jnp.all(etas, axis=1)
     best = jnp.argmax(ok)  # the first certified configuration; the last one is all-backup
     certified = ok[best]
@@ -378,6 +431,9 @@ def check_system(
     - the stable set lies in the safe set: `stable(x) <= safe(x)`;
     - a safe step ends safe: `safe_step(x, x') <= safe(x')` on the backup's step;
     - `step_checks`, if defined, equals `(safe_step, safe_step & stable(next))`;
+    - `recovery_check`, if defined, decides as the generic rollout where it says it is
+      complete (checked for the all-backup configuration and for the one that keeps the
+      backup's own actions as first actions);
     - the backup keeps a stable system stable: all stable at x, all stable after its step;
     - the horizon is long enough: from every state, under the backup, every agent either
       becomes unsafe or reaches its stable set within `horizon` states (default
@@ -450,12 +506,19 @@ def check_system(
         fused_ok, fused_stable = step_checks(system, x, nxt)
         end = _backup_rollout(system, x, safe, safe & stable, horizon)
         all_stable = jnp.all(stable)
+        finite = jnp.all(jnp.isfinite(actions), axis=-1)
+        generic = _check(system, x, actions, actions, finite, jnp.ones(n, bool), horizon)
+        fast = _checker(system, x, actions, actions, finite, horizon)
+        configs = jnp.stack([jnp.ones(n, bool), jnp.zeros(n, bool)])
         return {
             "stable but not safe": stable & ~safe,
             "safe_step true but the next state unsafe": ok & ~system.safe(nxt),
             "step_checks differs from (safe_step, safe_step & stable(next))": (fused_ok != ok)
             | (fused_stable != (ok & system.stable(nxt))),
-            "non-finite backup action": ~jnp.all(jnp.isfinite(actions), axis=-1),
+            "non-finite backup action": ~finite,
+            "recovery_check differs from the generic rollout": jnp.any(
+                jax.vmap(fast)(configs) != generic[None], axis=0
+            ),
             "all stable, but not after the backup's step": jnp.broadcast_to(
                 all_stable & ~jnp.all(system.stable(nxt)), (n,)
             ),

@@ -26,6 +26,15 @@ class MultiAgentSystem(Protocol):
     returning exactly `(safe_step(state, next_state), safe_step(...) & stable(next_state))`,
     computed more cheaply (a backup rollout needs both at every step). The shield calls it
     through `step_checks` below when it exists.
+
+    Optional: `recovery_check(state, first_actions, horizon) -> (check, complete) | None`.
+    `check(b)` must return, for every configuration b (bool[N]), the eta of the shield's
+    generic check: per agent, whether it is recoverable (Algorithm 2 over `horizon` states)
+    after one step in which agent i takes `first_actions[i]` where b_i and its backup action
+    otherwise. The shield calls it once per decision and uses `check` for every configuration
+    where `complete` (a bool array) holds, and its generic rollout elsewhere; returning None
+    means "no fast check here". The car world's broad phase (`mamps.braking`) is one;
+    `check_system` compares it with the generic rollout.
     """
 
     @property
