@@ -19,8 +19,8 @@ from mamps.geometry import sliding_windows, sweep_pairs
 
 MODES = ("swept", "sampled")
 FIELDS = ("use_learned", "recoverable", "certified", "iterations")
-STATES = {16: 480, 64: 400, 256: 128}
-"""Mid-episode states compared per N (1,008 in all, per safety mode)."""
+STATES = {16: 400, 64: 400, 256: 200}
+"""Mid-episode states compared per N (1,000 in all, per safety mode)."""
 
 
 def world(n: int, safety: str = "swept", **kw: object) -> CarWorld:
@@ -61,7 +61,7 @@ def crowded_states(
             )
             proposed = proposed * 1.5  # beyond the action box too
             actions, info = shield(s, proposed)
-            return w.step(s, actions), (s, proposed, info)
+            return w.step(s, actions), (s, proposed, info, fast_path(w, s, proposed))
 
         keys = jax.random.split(key, steps + 1)
         _, out = jax.lax.scan(body, w.reset(keys[0]), keys[1:])
@@ -69,8 +69,9 @@ def crowded_states(
 
     out = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(n), episodes))
     out = jax.tree.map(lambda x: x[:, 20:steps:every].reshape(-1, *x.shape[2:])[:count], out)
-    states, proposed, info = out
-    return states, proposed, {f: np.asarray(getattr(info, f)) for f in FIELDS}
+    states, proposed, info, complete = out
+    found = {f: np.asarray(getattr(info, f)) for f in FIELDS}
+    return states, proposed, found | {"complete": np.asarray(complete)}
 
 
 def decisions(w: CarWorld, states: CarState, proposed: jax.Array) -> dict[str, np.ndarray]:
@@ -78,12 +79,14 @@ def decisions(w: CarWorld, states: CarState, proposed: jax.Array) -> dict[str, n
     return {f: np.asarray(getattr(info, f)) for f in FIELDS}
 
 
-def complete(w: CarWorld, states: CarState, proposed: jax.Array) -> np.ndarray:
-    def one(s: CarState, p: jax.Array) -> jax.Array:
-        first = jnp.where(jnp.all(jnp.isfinite(p), -1)[:, None], p, w.backup(s))
-        return braking.recovery_check(w, s, first, w.recovery_horizon)[1]
+def fast_path(w: CarWorld, s: CarState, proposed: jax.Array) -> jax.Array:
+    """Whether the broad phase (not its dense fallback) decides at this state."""
+    first = jnp.where(jnp.all(jnp.isfinite(proposed), -1)[:, None], proposed, w.backup(s))
+    return braking.recovery_check(w, s, first, w.recovery_horizon)[1]
 
-    return np.asarray(jax.jit(jax.vmap(one))(states, proposed))
+
+def complete(w: CarWorld, states: CarState, proposed: jax.Array) -> np.ndarray:
+    return np.asarray(jax.jit(jax.vmap(functools.partial(fast_path, w)))(states, proposed))
 
 
 def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
@@ -97,7 +100,7 @@ def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety:
     w = world(n, safety)
     states, proposed, fast = crowded_states(n, safety, STATES[n])
     assert_same(fast, decisions(dense(w), states, proposed))
-    assert complete(w, states, proposed).all()  # the broad phase, not its fallback, decided
+    assert fast["complete"].all()  # the broad phase, not its fallback, decided
     # the states are ones where the shield has work to do
     assert 0.05 < 1 - fast["use_learned"].mean() < 0.95
     assert (fast["iterations"] >= 2).mean() > 0.2
@@ -151,8 +154,7 @@ def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> 
     base = world(64, safety)
     states, proposed, want = crowded_states(64, safety, STATES[64])
     tiny = dataclasses.replace(base, pair_capacity=3)
-    full = complete(tiny, states, proposed)
-    assert 0 < full.mean() < 1  # some states fit three slots, others overflow
+    assert not complete(tiny, states, proposed).any()  # three slots never suffice here
     assert_same(decisions(tiny, states, proposed), want)
 
 

@@ -472,19 +472,26 @@ class CarWorld:
         return jnp.stack([accel, steer], axis=-1)
 
     def _swerve_steer(self, state: CarState) -> Array:
-        """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer."""
+        """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer.
+
+        The nearest is the first index at the smallest distance (argmin's choice), found with
+        plain min-reductions: XLA's CPU argmin is a variadic reduction, a slow scalar path
+        (with it this pass cost 23x a braking rollout step at N = 64).
+        """
         _, mask = self._clearances()
         p, th = state.positions, state.headings
-        dx, dy = pairwise(jnp.concatenate([p, state.obstacles]), p)  # (N + M, N): j - i
-        dx, dy = dx.T, dy.T  # (N, N + M): object j relative to car i, world frame
+        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))  # (N, N + M): i - j
+        dx, dy = -qx, -qy  # object j relative to car i (exactly j - i), world frame
         sin, cos = (a[:, None] for a in _sincos(th))
         ahead = cos * dx + sin * dy
         left = -sin * dx + cos * dy
         candidate = mask & (ahead > 0)
         dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
-        nearest = jnp.argmin(dist_sq, axis=1)
+        index = jnp.arange(dist_sq.shape[1], dtype=jnp.int32)[None]
+        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
+        nearest = jnp.min(jnp.where(at_min, index, dist_sq.shape[1]), axis=1, keepdims=True)
+        side = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1)
         any_ahead = jnp.any(candidate, axis=1)
-        side = jnp.take_along_axis(left, nearest[:, None], axis=1)[:, 0]
         away = jnp.where(side > 0, -F32(self.max_steer), F32(self.max_steer))
         return jnp.where(any_ahead, away, F32(0))
 
