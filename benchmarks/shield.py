@@ -10,13 +10,18 @@ MAMPS intervenes on them). The proposed actions are the policy's at those states
 Before anything is timed, the JAX decisions are compared with tests/reference_shield.py
 (Algorithm 1 line by line in NumPy) on the N=4 states. Latencies are per decision: one
 jit-compiled call on one state, `block_until_ready`, cycling through the states; median and
-p99 over `--calls` calls after a warm-up. By default the process runs with JAX's CPU async
-dispatch off (`jax_cpu_enable_async_dispatch=False`), which we measured to cut batch-1
-latency by ~2x on a loaded 2-core machine; one row repeats the headline number in a child
-process with JAX's default (async on) for comparison.
+p99 over `--calls` calls after a warm-up.
 
-Targets (issue 3): median <= 50 us at N=4, M=4 (batch 1) and >= 100x the NumPy version;
-<= 2 ms per decision at N=64.
+Two paths are reported. The synchronous path: this process sets
+`jax_cpu_enable_async_dispatch=False` itself (every row but the README's). The README path:
+a fresh child interpreter that sets no JAX flag, only `import mamps` (which turns async
+dispatch off unless `MAMPS_ASYNC_DISPATCH=1`), runs the README's "Shielding any policy" loop
+verbatim (the full-throttle policy, 300 steps per episode, eager `world.step`) and times each
+`shield(state, proposed)` call, then times the benchmark's own states; a second child does
+the same with `MAMPS_ASYNC_DISPATCH=1`, JAX's default dispatch.
+
+Targets: median <= 50 us at N=4, M=4 (batch 1) on both paths (issues 3 and 13) and >= 100x
+the NumPy version; <= 2 ms per decision at N=64.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mamps
 from mamps import CarState, CarWorld, Shield
 from mamps.evaluate import decision_latency
 
@@ -100,7 +106,7 @@ def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, cou
     times = []
     for i in range(count):
         t0 = time.perf_counter()
-        ref.decide(cars, [ref.mamps(cars, agents[i], props[i])], obstacles[i : i + 1],
+        ref.decide(cars, [ref.mamps(cars, agents[i], props[i], obstacles[i])], obstacles[i : i + 1],
                    world.recovery_horizon)  # fmt: skip
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e6)
@@ -116,8 +122,9 @@ def check_parity(world: CarWorld, states: CarState, proposed: jax.Array) -> int:
         backup_policy=world.backup_policy,
     )
     agents, props = np.asarray(states.agents), np.asarray(proposed)
-    gens = [ref.mamps(cars, agents[i], props[i]) for i in range(len(props))]
-    want = ref.decide(cars, gens, np.asarray(states.obstacles), world.recovery_horizon)
+    obstacles = np.asarray(states.obstacles)  # the swerve backup steers away from them
+    gens = [ref.mamps(cars, agents[i], props[i], obstacles[i]) for i in range(len(props))]
+    want = ref.decide(cars, gens, obstacles, world.recovery_horizon)
     for i, w in enumerate(want):
         assert w != ref.DIVERGES and bool(info.certified[i]), i
         np.testing.assert_array_equal(np.asarray(info.use_learned[i]), w[0])
@@ -140,33 +147,77 @@ class Table:
             print("| " + " | ".join(row) + " |")
 
 
-def child_latency(calls: int) -> dict[str, float]:
-    """The headline latency in a fresh process with JAX's default (async dispatch on)."""
+def readme_loop(episodes: int) -> np.ndarray:
+    """The README's "Shielding any policy" loop; the time of each shield decision (us).
+
+    The loop is the README's, line for line (a few episodes with keys 0, 1, ...), except that
+    the policy's proposal is computed before the timed call and the call is waited for.
+    """
+    world = mamps.CarWorld(n_agents=4, n_obstacles=4)
+    shield = jax.jit(mamps.Shield(world, method="mamps"))
+
+    def my_policy(obs: jax.Array) -> jax.Array:
+        return jnp.tile(jnp.array([1.0, 0.3]), (obs.shape[0], 1))
+
+    times = []
+    for episode in range(episodes):
+        state = world.reset(jax.random.key(episode))
+        for _ in range(300):
+            proposed = my_policy(world.observe(state))
+            t0 = time.perf_counter()
+            actions, info = shield(state, proposed)
+            jax.block_until_ready((actions, info))
+            times.append(time.perf_counter() - t0)
+            state = world.step(state, actions)
+            assert world.safe(state).all() and info.certified
+    return np.asarray(times[1:]) * 1e6  # the first call compiles
+
+
+def readme_child(calls: int, async_dispatch: bool) -> dict[str, dict[str, float]]:
+    """The README path in a fresh interpreter: only `import mamps`'s settings."""
+    env = {k: v for k, v in os.environ.items() if k != "MAMPS_ASYNC_DISPATCH"}
+    if async_dispatch:
+        env["MAMPS_ASYNC_DISPATCH"] = "1"
     out = subprocess.run(
-        [sys.executable, __file__, "--async-dispatch", "--calls", str(calls)],
+        [sys.executable, __file__, "--readme-child", "--calls", str(calls)],
         check=True,
         capture_output=True,
         text=True,
+        env=env,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_readme_child(calls: int) -> None:
+    """Child process: the README loop and the benchmark states, as JSON on stdout."""
+    us = readme_loop(episodes=3)
+    world4 = CarWorld(n_agents=4, n_obstacles=4)
+    states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
+    med, p99 = decision_latency(Shield(world4, "mamps"), states4, proposed4, calls)
+    result = {
+        "async": bool(jax.config.values["jax_cpu_enable_async_dispatch"]),
+        "readme": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))},
+        "states": {"median": med, "p99": p99},
+    }
+    print(json.dumps(result))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--calls", type=int, default=5000, help="timed calls per latency row")
     parser.add_argument("--quick", action="store_true", help="skip N=64 and exact at N=8")
-    parser.add_argument("--async-dispatch", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--readme-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    # Read when the CPU backend starts, so before any computation.
-    jax.config.update("jax_cpu_enable_async_dispatch", args.async_dispatch)
+    if args.readme_child:  # the README path: no JAX flag set here
+        run_readme_child(args.calls)
+        return
+    # The synchronous path, whatever `import mamps` did. Read when the CPU backend starts,
+    # so before any computation.
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
     world4 = CarWorld(n_agents=4, n_obstacles=4)
     states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
     shield4 = Shield(world4, "mamps")
-    if args.async_dispatch:  # child process: only the headline number, as JSON
-        med, p99 = decision_latency(shield4, states4, proposed4, args.calls)
-        print(json.dumps({"median": med, "p99": p99}))
-        return
 
     print(f"# benchmarks/shield.py on {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, jax {jax.__version__}, "
@@ -181,9 +232,15 @@ def main() -> None:
     note = f"{np_med / med:.0f}x faster; targets <= 50 us, >= 100x"
     table.add("mamps N=4 M=4, batch 1, median / p99 (us)", f"{med:.1f} / {p99:.1f}",
               f"{np_med:.0f} (median)", note)  # fmt: skip
-    child = child_latency(args.calls)
-    table.add("same, JAX default async dispatch (us)",
-              f"{child['median']:.1f} / {child['p99']:.1f}", "", "fresh process")  # fmt: skip
+    for async_dispatch in (False, True):
+        child = readme_child(args.calls, async_dispatch)
+        how = "MAMPS_ASYNC_DISPATCH=1" if async_dispatch else "`import mamps` defaults"
+        assert child["async"] == async_dispatch
+        table.add(f"README loop, fresh interpreter, {how} (us)",
+                  f"{child['readme']['median']:.1f} / {child['readme']['p99']:.1f}", "",
+                  "target <= 50 us" if not async_dispatch else "")  # fmt: skip
+        table.add(f"these states, fresh interpreter, {how} (us)",
+                  f"{child['states']['median']:.1f} / {child['states']['p99']:.1f}")  # fmt: skip
     for method in ("naive", "none"):
         m_med, m_p99 = decision_latency(Shield(world4, method), states4, proposed4, args.calls)
         table.add(f"{method} N=4 M=4, batch 1 (us)", f"{m_med:.1f} / {m_p99:.1f}")

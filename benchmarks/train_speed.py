@@ -1,6 +1,10 @@
-"""Training throughput of the MADDPG presets: env steps/s and updates/s of the jitted iteration.
+"""Training and evaluation throughput: env steps/s of the jitted training iteration (per
+preset) and of batched evaluation episodes (unshielded and under MAMPS).
 
 Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --iters 20]
+
+`import mamps` turns JAX's CPU async dispatch off (see `mamps/__init__.py`); run with
+`MAMPS_ASYNC_DISPATCH=1` to measure JAX's default (async) instead. The first line says which.
 """
 
 from __future__ import annotations
@@ -10,9 +14,12 @@ import time
 
 import jax
 
+from mamps.baselines import goal_policy
 from mamps.cars import CarWorld
+from mamps.episode import episode_fn, episode_keys
 from mamps.maddpg.config import preset
 from mamps.maddpg.train import init_state, make_iteration
+from mamps.shield import Shield
 
 
 def measure(name: str, world: CarWorld, iters: int) -> None:
@@ -33,15 +40,39 @@ def measure(name: str, world: CarWorld, iters: int) -> None:
     )
 
 
+def measure_evaluation(world: CarWorld, method: str, episodes: int, repeats: int) -> None:
+    """Env steps/s of `episodes` batched episodes of the goal policy (compiled once)."""
+    shield = None if method == "unshielded" else Shield(world, method)
+    run = jax.jit(jax.vmap(episode_fn(world, goal_policy(world), shield, world.episode_steps)))
+    keys = episode_keys(0, episodes)
+    jax.block_until_ready(run(keys))  # compile
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(keys))
+        best = min(best, time.perf_counter() - t0)
+    print(
+        f"evaluate {world.n_agents}A{world.n_obstacles}O {method:10s}: "
+        f"{episodes * world.episode_steps / best:8.0f} env-steps/s "
+        f"({episodes} episodes in {best:.2f} s, best of {repeats})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--agents", type=int, default=3)
     parser.add_argument("--obstacles", type=int, default=3)
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
+    parser.add_argument("--repeats", type=int, default=3, help="timed evaluation runs")
     args = parser.parse_args()
+    dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
+    print(f"# JAX CPU dispatch: {dispatch}")
     world = CarWorld(n_agents=args.agents, n_obstacles=args.obstacles)
     for name in ("default", "paper"):
         measure(name, world, args.iters)
+    for method in ("unshielded", "mamps"):
+        measure_evaluation(world, method, args.episodes, args.repeats)
 
 
 if __name__ == "__main__":

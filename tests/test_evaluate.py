@@ -14,6 +14,8 @@ from mamps.cars import CarState, CarWorld
 from mamps.episode import STUCK_STEPS, Episode, StepRecord, episode_keys, outcomes, run_episodes
 from mamps.evaluate import episode_rows, summarize, wilson_interval
 from mamps.experiments import (
+    EvaluateCommand,
+    ReproduceCommand,
     evaluate_command,
     evaluate_setting,
     markdown_table,
@@ -22,6 +24,7 @@ from mamps.experiments import (
     write_csv,
 )
 from mamps.named import make_shield
+from mamps.outputs import OutputExistsError
 
 
 def _episodes(
@@ -233,13 +236,15 @@ def test_paired_episodes_share_start_states(adversarial_runs):
 def test_trajectory_file_replays_through_world_step(tmp_path):
     path = tmp_path / "traj.npz"
     evaluate_command(
-        agents=2,
-        obstacles=2,
-        policy="nan",
-        methods="mamps",
-        episodes=3,
-        seed=1,
-        save_trajectories=path,
+        EvaluateCommand(
+            agents=2,
+            obstacles=2,
+            policy="nan",
+            methods="mamps",
+            episodes=3,
+            seed=1,
+            save_trajectories=path,
+        )
     )
     data = np.load(path)
     e, t = 3, 300
@@ -280,13 +285,17 @@ def test_trajectory_file_replays_through_world_step(tmp_path):
 
 def test_evaluate_json_schema_and_refusal(tmp_path):
     out = tmp_path / "out.json"
-    evaluate_command(
+    command = EvaluateCommand(
         agents=2, obstacles=1, policy="goal", methods="none,naive", episodes=2, json=out
     )
+    evaluate_command(command)
     rows = json.loads(out.read_text())["rows"]
     keys = {
         "agents",
         "obstacles",
+        "arena_half_width",
+        "safety",
+        "margin",
         "policy",
         "method",
         "backup",
@@ -306,9 +315,11 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
         "latency_us_p99",
     }
     assert len(rows) == 2 and all(keys <= set(r) for r in rows)
+    world = {(r["arena_half_width"], r["safety"], r["margin"]) for r in rows}
+    assert world == {(1.0, "swept", 0.02)}  # the default world, recorded
     assert all(r["latency_us_median"] > 0 for r in rows)
-    with pytest.raises(SystemExit, match="overwrite"):
-        evaluate_command(agents=2, obstacles=1, policy="goal", methods="none", episodes=2, json=out)
+    with pytest.raises(OutputExistsError, match="refusing to overwrite"):
+        evaluate_command(command)
 
 
 @pytest.mark.parametrize("backup", ["brake", "swerve"])
@@ -350,7 +361,7 @@ def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backu
 @pytest.mark.slow
 def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
     out = tmp_path / "results"
-    reproduce_command(episodes=2, out=out, methods="none,mamps")
+    reproduce_command(ReproduceCommand(episodes=2, out=out, methods="none,mamps"))
     names = {p.name for p in out.iterdir()}
     expected = {
         "results.json",
@@ -381,8 +392,8 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
     trained = {r["policy"]: r["trained_shield"] for r in rows}
     assert trained == {"maddpg": "none", "maddpg-shielded": "mamps"}
     assert all(r["pr_safe"] == 1.0 for r in rows if r["method"] == "mamps")
-    with pytest.raises(SystemExit, match="overwrite"):
-        reproduce_command(episodes=2, out=out)
+    with pytest.raises(OutputExistsError, match="refusing to overwrite"):
+        reproduce_command(ReproduceCommand(episodes=2, out=out))
 
 
 def test_unshielded_episodes_without_checks_match_method_none_and_trainer_outcomes() -> None:

@@ -355,8 +355,19 @@ def _csv_steps(path: Path) -> list[int]:
         return [int(r["env_steps"]) for r in csv.DictReader(f)]
 
 
+def _refused(capsys, args: list[str]) -> str:
+    """The one-line message of a command-line refusal (status 2, no traceback)."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exited:
+        main(args)
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mamps: error: ") and err.count("\n") == 1, err
+    return err
+
+
 @pytest.mark.slow
-def test_cli_train_resume_and_refusal(tmp_path):
+def test_cli_train_resume_and_refusal(tmp_path, capsys):
     out = tmp_path / "cli"
     args = [
         "train",
@@ -384,8 +395,7 @@ def test_cli_train_resume_and_refusal(tmp_path):
     assert config["world"]["n_agents"] == 1 and config["train"]["total_steps"] == 1024
     assert config["code"]["mamps"] == mamps.__version__ and config["code"]["jax"] == jax.__version__
     started = config["code"]
-    with pytest.raises(ValueError, match="already exists"):
-        main([*args, "--steps", "1024"])
+    assert "already exists" in _refused(capsys, [*args, "--steps", "1024"])
     main([*args, "--steps", "2048", "--resume"])
     config = json.loads((out / "config.json").read_text())
     assert config["code"] == started and "resumed_with" not in config  # same code resumed
@@ -404,21 +414,20 @@ def test_cli_train_resume_and_refusal(tmp_path):
     assert ckpt.read_header(out / "best_policy.eqx")[0].env_steps == -max(evals)[1]
     main([*args, "--steps", "512", "--force"])
     assert ckpt.read_header(out / "checkpoint.eqx")[0].env_steps == 512
-    with pytest.raises(ValueError, match="--steps"):
-        main([*args, "--steps", "0", "--force"])
+    assert "--steps 0 is invalid" in _refused(capsys, [*args, "--steps", "0", "--force"])
 
 
-def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path):
+def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--agents", "1", "--obstacles", "0", "--out", str(out), "--no-progress"]
     args += ["--eval-episodes", "2", "--steps", "512"]
     main([*args, "--collision-weight", "5", "--bonus-radius", "0.1"])
     world = json.loads((out / "config.json").read_text())["world"]
     assert (world["collision_weight"], world["bonus_radius"], world["bonus_weight"]) == (5, 0.1, 1)
-    with pytest.raises(ValueError, match="collision_weight: file has 5.0, expected 1.0"):
-        main([*args, "--resume"])  # resuming needs the same world
-    with pytest.raises(ValueError, match="collision_weight=-1.0 is invalid"):
-        main([*args, "--collision-weight", "-1", "--force"])
+    err = _refused(capsys, [*args, "--resume"])  # resuming needs the same world
+    assert "collision_weight: file has 5.0, expected 1.0" in err
+    err = _refused(capsys, [*args, "--collision-weight", "-1", "--force"])
+    assert "--collision-weight -1.0 is invalid" in err
     # `mamps evaluate` takes the run folder (its best_policy.eqx) and the run's own world
     report = tmp_path / "rows.json"
     evaluate = ["evaluate", "--episodes", "3", "--json", str(report), "--force"]
@@ -428,12 +437,11 @@ def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path):
     assert rows[1]["pr_safe"] == 1.0 and rows[0]["policy"] == str(out)
     main([*evaluate, "--policy", str(out / "policy.eqx")])
     assert len(json.loads(report.read_text())["rows"]) == 3  # none, naive, mamps
-    with pytest.raises(ValueError, match="--agents 3 contradicts"):
-        main(["evaluate", "--policy", str(out), "--agents", "3", "--episodes", "3"])
-    with pytest.raises(ValueError, match="no such checkpoint"):
-        main(["evaluate", "--policy", str(out / "missing.eqx"), "--episodes", "3"])
-    with pytest.raises(ValueError, match="is unknown"):
-        main(["evaluate", "--policy", "maddpgg", "--episodes", "3"])
+    err = _refused(capsys, ["evaluate", "--policy", str(out), "--agents", "3", "--episodes", "3"])
+    assert "--agents 3 contradicts" in err
+    err = _refused(capsys, ["evaluate", "--policy", str(out / "missing.eqx"), "--episodes", "3"])
+    assert "no such checkpoint" in err
+    assert "is unknown" in _refused(capsys, ["evaluate", "--policy", "maddpgg", "--episodes", "3"])
 
 
 def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypatch):

@@ -16,10 +16,10 @@ from pathlib import Path
 from mamps.cars import CarWorld
 from mamps.maddpg.evaluation import eval_keys, evaluate_policy
 from mamps.maddpg.policy import load_policy, setting_name, shipped_policy_path, shipped_world
+from mamps.named import SETTINGS
 from mamps.shield import Shield
 
 HERE = Path(__file__).parent
-SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 EPISODES = 500
 EVAL_SEED = 2026
 """Seed of the held-out episodes (the EVAL stream, which training never draws from)."""

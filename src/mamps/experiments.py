@@ -8,31 +8,100 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 from mamps.cars import BackupName, CarState, CarWorld
 from mamps.episode import Episode, episode_keys, run_episodes
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
-from mamps.named import make_policy, make_shield
+from mamps.named import SETTINGS, make_policy, make_shield
+from mamps.options import WORLD_FLAGS, WorldFlags, build_world, flag_message
+from mamps.outputs import output_files, output_folder
 from mamps.shield import METHODS
 
-SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
-"""The paper's settings: (agents, obstacles)."""
-PAPER_METHODS = ("none", "naive", "mamps", "exact")
+
+def _hint(default: str) -> Any:
+    """`tyro.conf.arg` that shows `default` as a flag's default."""
+    return tyro.conf.arg(help_behavior_hint=f"(default: {default})")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateCommand:
+    """Evaluate a policy under shields on paired episodes and print the metrics table.
+
+    The policy is a shipped one (maddpg: trained without a shield, the paper's recipe;
+    maddpg-shielded: trained under MAMPS), a scripted one (see `mamps.baselines`), or a
+    checkpoint (.eqx) or training run folder (its best_policy.eqx), evaluated in the world it
+    was trained in.
+    """
+
+    agents: Annotated[int | None, _hint("3, or the checkpoint's")] = None
+    """Number of agents N."""
+    obstacles: Annotated[int | None, _hint("3, or the checkpoint's")] = None
+    """Number of obstacles M."""
+    world: WorldFlags = WorldFlags()
+    policy: str = "maddpg"
+    """A name (maddpg, maddpg-shielded, random, adversarial, nan, goal), a .eqx or a run folder."""
+    methods: str = "none,naive,mamps"
+    """Comma-separated shield methods: none, naive, mamps, exact."""
+    episodes: int = 500
+    """Number of paired episodes (the same start states for every method)."""
+    seed: int = 0
+    """Seed of the start states and of the policy's randomness."""
+    horizon: Annotated[int | None, _hint("the world's stopping horizon")] = None
+    """Recoverability check length in states."""
+    json: Path | None = None
+    """Write the summary rows here."""
+    csv: Path | None = None
+    """Write the per-episode rows here."""
+    save_trajectories: Path | None = None
+    """Write the episodes here (.npz; suffixed by method when several)."""
+    force: bool = False
+    """Overwrite existing output files."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceCommand:
+    """Run the paper's experiment: four settings x methods with the shipped MADDPG policies.
+
+    The paper's rows use its straight braking backup ("brake"). With --liveness, each setting
+    also gets the rows of `LIVENESS_ARMS`: the paper's policy under MAMPS with the swerve
+    backup, and the shipped shield-trained policy under MAMPS and without a shield.
+    """
+
+    episodes: int = 500
+    """Paired episodes per setting."""
+    out: Path = Path("results")
+    """Folder for results.json, results.md, episodes.csv, figures and GIFs."""
+    seed: int = 0
+    """Seed of the start states."""
+    methods: str = ",".join(METHODS)
+    """Comma-separated methods of the paper's rows."""
+    force: bool = False
+    """Replace a non-empty output folder."""
+    liveness: bool = True
+    """Add the swerve-backup and shield-trained rows."""
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
-    """Methods from 'none,naive' or a sequence; each validated."""
+    """Methods from 'none,naive' or a sequence; each one of `mamps.shield.METHODS`."""
     names = methods.split(",") if isinstance(methods, str) else list(methods)
     names = [m.strip() for m in names if m.strip()]
     bad = [m for m in names if m not in METHODS]
     if bad or not names:
-        raise ValueError(f"methods={methods!r}: unknown {bad}; choose from {', '.join(METHODS)}.")
+        given = methods if isinstance(methods, str) else ",".join(methods)
+        what = f"unknown method {', '.join(bad)}" if bad else "no method"
+        raise ValueError(f"--methods {given!r}: {what}; choose from {', '.join(METHODS)}.")
     return tuple(names)
+
+
+def _check_episodes(episodes: int) -> None:
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"--episodes {episodes!r} is invalid: it must be an integer >= 1.")
 
 
 def evaluate_setting(
@@ -48,15 +117,18 @@ def evaluate_setting(
 
     Returns the summary rows (the JSON schema), the per-episode rows and the episodes.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes} must be >= 1.")
+    _check_episodes(episodes)
+    try:  # every refusal before anything is compiled
+        shields = {method: make_shield(world, method, horizon) for method in methods}
+    except ValueError as err:
+        flags = {"method": "--methods", "horizon": "--horizon"}
+        raise ValueError(flag_message(str(err), flags)) from None
     policy = make_policy(policy_name, world)
     keys = episode_keys(seed, episodes)
     summary: list[dict[str, Any]] = []
     per_episode: list[dict[str, Any]] = []
     runs: dict[str, Episode] = {}
-    for method in methods:
-        shield = make_shield(world, method, horizon)
+    for method, shield in shields.items():
         run = run_episodes(world, policy, shield, keys)
         rows = episode_rows(run)
         stats = summarize(rows)
@@ -64,6 +136,9 @@ def evaluate_setting(
         head = {
             "agents": world.n_agents,
             "obstacles": world.n_obstacles,
+            "arena_half_width": world.arena_half_width,
+            "safety": world.safety,
+            "margin": world.margin,
             "policy": policy_name,
             "method": method,
             "backup": world.backup_policy,
@@ -183,86 +258,74 @@ def _with_ci(row: dict[str, Any], name: str) -> str:
     return f"{row[name]:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-def _refuse_existing(paths: Sequence[Path | None], force: bool) -> None:
-    existing = [str(p) for p in paths if p is not None and p.exists()]
-    if existing and not force:
-        raise SystemExit(f"refusing to overwrite {', '.join(existing)}; pass --force to replace.")
-
-
-def evaluate_command(
-    agents: int | None = None,
-    obstacles: int | None = None,
-    policy: str = "maddpg",
-    methods: str = "none,naive,mamps",
-    episodes: int = 500,
-    seed: int = 0,
-    horizon: int | None = None,
-    json: Path | None = None,
-    csv: Path | None = None,
-    save_trajectories: Path | None = None,
-    force: bool = False,
-    backup: BackupName | None = None,
-) -> list[dict[str, Any]]:
-    """Evaluate a policy under shields on paired episodes and print the metrics table.
-
-    Args:
-        agents: Number of agents N (default 3, or the checkpoint's).
-        obstacles: Number of obstacles M (default 3, or the checkpoint's).
-        policy: maddpg (shipped checkpoint), random, adversarial, nan, goal, or a checkpoint
-            (.eqx) or training run folder (its best_policy.eqx), evaluated in its own world.
-        methods: Comma-separated shield methods: none, naive, mamps, exact.
-        episodes: Number of paired episodes (the same start states for every method).
-        seed: Seed of the start states and of the policy's randomness.
-        horizon: Recoverability check length in states (default: the world's stopping horizon).
-        json: Write the summary rows here.
-        csv: Write the per-episode rows here.
-        save_trajectories: Write the episodes here (.npz; suffixed by method when several).
-        force: Overwrite existing output files.
-        backup: The shields' backup policy, "swerve" or "brake" (the paper's); default the
-            policy's own world's (a checkpoint's, or the library default "swerve").
-    """
-    names = parse_methods(methods)
-    traj_paths = _trajectory_paths(save_trajectories, names)
-    _refuse_existing([json, csv, *traj_paths.values()], force)
-    world = _evaluation_world(policy, agents, obstacles)
-    if backup is not None:
-        world = dataclasses.replace(world, backup_policy=backup)
-    summary, per_episode, runs = evaluate_setting(world, policy, names, episodes, seed, horizon)
+def evaluate_command(cmd: EvaluateCommand) -> list[dict[str, Any]]:
+    """Run `mamps evaluate`: check everything, evaluate, print the table, write the files."""
+    names = parse_methods(cmd.methods)
+    _check_episodes(cmd.episodes)
+    traj_paths = _trajectory_paths(cmd.save_trajectories, names)
+    output_files([cmd.json, cmd.csv, *traj_paths.values()], cmd.force)
+    world = _evaluation_world(cmd)
+    summary, per_episode, runs = evaluate_setting(
+        world, cmd.policy, names, cmd.episodes, cmd.seed, cmd.horizon
+    )
     print(markdown_table(summary), end="")
-    if json is not None:
-        write_json(json, summary)
-    if csv is not None:
-        write_csv(csv, per_episode)
+    if cmd.json is not None:
+        write_json(cmd.json, summary)
+    if cmd.csv is not None:
+        write_csv(cmd.csv, per_episode)
     for method, path in traj_paths.items():
-        write_trajectories(path, world, runs[method], method, policy)
+        write_trajectories(path, world, runs[method], method, cmd.policy)
     return summary
 
 
-def _evaluation_world(policy: str, agents: int | None, obstacles: int | None) -> CarWorld:
-    """The default world for a named policy; a checkpoint's own world for a file.
+def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
+    """The world of `mamps evaluate`: the default one for a named policy, a checkpoint's own.
 
     `maddpg-shielded` runs in the world its shipped checkpoint was trained in (its backup).
+    The flags a policy reads (the setting, the arena) must agree with its checkpoint; the
+    others (backup, safety check, margin) apply to any policy.
     """
     from mamps.maddpg.checkpoint import read_header
+    from mamps.maddpg.policy import shipped_policy_path, shipped_world
     from mamps.named import policy_file
 
-    path = policy_file(policy)
+    try:
+        path = policy_file(cmd.policy)
+    except ValueError as err:
+        raise ValueError(flag_message(str(err), {"policy": "--policy"})) from None
+    flags = cmd.world.world_fields()
     if path is None:
-        n = 3 if agents is None else agents
-        m = 3 if obstacles is None else obstacles
-        if policy == "maddpg-shielded":
-            from mamps.maddpg.policy import shipped_world
-
-            return shipped_world(n, m, shielded=True)
-        return CarWorld(n_agents=n, n_obstacles=m)
+        n = 3 if cmd.agents is None else cmd.agents
+        m = 3 if cmd.obstacles is None else cmd.obstacles
+        shielded = cmd.policy == "maddpg-shielded"
+        shipped = shipped_policy_path(n, m, shielded)
+        if cmd.policy not in ("maddpg", "maddpg-shielded") or not shipped.is_file():
+            # (for a missing shipped policy, its loader says which settings are shipped)
+            return build_world(n_agents=n, n_obstacles=m, **flags)
+        trained = read_header(shipped)[0].world_config()
+        _check_agreement(shipped, trained, arena_half_width=cmd.world.arena_half_width)
+        if shielded:
+            return build_world(shipped_world(n, m, shielded=True), **flags)
+        return build_world(n_agents=n, n_obstacles=m, **flags)
     world = read_header(path)[0].world_config()
-    for flag, given, have in (
-        ("--agents", agents, world.n_agents),
-        ("--obstacles", obstacles, world.n_obstacles),
-    ):
-        if given is not None and given != have:
-            raise ValueError(f"{flag} {given} contradicts {path}, trained with {have}.")
-    return world
+    _check_agreement(
+        path,
+        world,
+        n_agents=cmd.agents,
+        n_obstacles=cmd.obstacles,
+        arena_half_width=cmd.world.arena_half_width,
+    )
+    return build_world(world, **flags)
+
+
+def _check_agreement(path: Path, trained: CarWorld, **given: Any) -> None:
+    """Refuse world flags (None: not given) that contradict the world a policy was trained in."""
+    for name, value in given.items():
+        have = getattr(trained, name)
+        if value is not None and value != have:
+            raise ValueError(
+                f"{WORLD_FLAGS[name]} {value} contradicts {path}, trained with {have}."
+            )
 
 
 def _trajectory_paths(path: Path | None, methods: Sequence[str]) -> dict[str, Path]:
@@ -282,39 +345,18 @@ LIVENESS_ARMS: tuple[tuple[str, BackupName, tuple[str, ...]], ...] = (
 under MAMPS with the swerve backup; the shield-trained policy under MAMPS and unshielded."""
 
 
-def reproduce_command(
-    episodes: int = 500,
-    out: Path = Path("results"),
-    seed: int = 0,
-    methods: str = ",".join(PAPER_METHODS),
-    force: bool = False,
-    liveness: bool = True,
-) -> Path:
-    """Run the paper's experiment: four settings x methods with the shipped MADDPG policies.
-
-    The paper's rows use its straight braking backup ("brake"). With `liveness`, each setting
-    also gets the rows of `LIVENESS_ARMS`: the paper's policy under MAMPS with the swerve
-    backup, and the shipped shield-trained policy under MAMPS and without a shield.
-
-    Args:
-        episodes: Paired episodes per setting.
-        out: Folder for results.json, results.md, episodes.csv, figures and GIFs.
-        seed: Seed of the start states.
-        methods: Comma-separated methods of the paper's rows (default: none, naive, mamps,
-            exact).
-        force: Replace a non-empty output folder.
-        liveness: Add the swerve-backup and shield-trained rows.
-    """
+def reproduce_command(cmd: ReproduceCommand) -> Path:
+    """Run `mamps reproduce` (see `ReproduceCommand`) into `cmd.out`; returns the folder."""
     from tqdm import tqdm
 
     from mamps import figures
 
-    names = parse_methods(methods)
-    if out.exists() and any(out.iterdir()) and not force:
-        raise SystemExit(f"refusing to overwrite the non-empty folder {out}; pass --force.")
-    out.mkdir(parents=True, exist_ok=True)
+    names = parse_methods(cmd.methods)
+    _check_episodes(cmd.episodes)
+    episodes, seed, out = cmd.episodes, cmd.seed, Path(cmd.out)
+    output_folder(out, cmd.force)
     arms: list[tuple[str, BackupName, tuple[str, ...]]] = [("maddpg", "brake", names)]
-    arms += LIVENESS_ARMS if liveness else ()
+    arms += LIVENESS_ARMS if cmd.liveness else ()
     summary: list[dict[str, Any]] = []
     per_episode: list[dict[str, Any]] = []
     last_runs: dict[str, tuple[CarWorld, Episode]] = {}
@@ -334,7 +376,7 @@ def reproduce_command(
     write_json(out / "results.json", summary)
     write_csv(out / "episodes.csv", per_episode)
     command = f"mamps reproduce --episodes {episodes} --seed {seed}"
-    if not liveness:
+    if not cmd.liveness:
         command += " --no-liveness"
     (out / "results.md").write_text(
         f"# Results ({episodes} paired episodes per setting, seed {seed})\n\n"

@@ -109,9 +109,10 @@ def fig3(path: Path) -> Path:
     """Training curves of the shipped policies (the paper's Fig. 3), from their metrics CSVs."""
     from mamps.maddpg.plot import plot_curves
     from mamps.maddpg.policy import shipped_policy_path
+    from mamps.named import SETTINGS
 
     runs = []
-    for agents, obstacles in ((3, 3), (3, 4), (4, 3), (4, 4)):
+    for agents, obstacles in SETTINGS:
         metrics = shipped_policy_path(agents, obstacles).parent / "metrics.csv"
         if metrics.is_file():
             runs.append((f"{agents}A{obstacles}O", metrics))

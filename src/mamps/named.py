@@ -11,8 +11,11 @@ from typing import Any
 
 from mamps.baselines import SCRIPTED, Policy, observation_policy
 from mamps.cars import CarWorld
-from mamps.shield import METHODS
+from mamps.shield import Shield
 
+SETTINGS: tuple[tuple[int, int], ...] = ((3, 3), (3, 4), (4, 3), (4, 4))
+"""The paper's settings, (agents, obstacles): those of its experiment and of the shipped
+policies."""
 POLICIES: tuple[str, ...] = ("maddpg", "maddpg-shielded", "random", "adversarial", "nan", "goal")
 """Policy names: the shipped MADDPG policies (trained without / with the shield) and the
 scripted ones of `mamps.baselines`."""
@@ -46,10 +49,12 @@ def make_policy(name: str, world: CarWorld) -> Policy:
     """A policy by name, scripted, shipped (`maddpg`) or from a checkpoint.
 
     `maddpg` is the shipped checkpoint for this setting (`maddpg-shielded`: the one trained
-    under the shield); a checkpoint path or run folder (see
-    `policy_file`) must have been trained in `world`.
+    under the shield); it and a checkpoint path or run folder (see `policy_file`) must have
+    been trained in `world` (up to the fields a policy does not read, such as the backup).
     """
+    from mamps.maddpg import checkpoint as ckpt
     from mamps.maddpg import load_policy, load_policy_file
+    from mamps.maddpg.policy import shipped_policy_path
 
     path = policy_file(name)
     if path is not None:
@@ -57,14 +62,12 @@ def make_policy(name: str, world: CarWorld) -> Policy:
     if name in ("maddpg", "maddpg-shielded"):
         shielded = name == "maddpg-shielded"
         policy = load_policy(world.n_agents, world.n_obstacles, shielded=shielded)
+        shipped = shipped_policy_path(world.n_agents, world.n_obstacles, shielded)
+        ckpt.check_world(shipped, ckpt.read_header(shipped)[0], world)
         return observation_policy(world, policy)
     return SCRIPTED[name](world)
 
 
 def make_shield(world: CarWorld, method: str, horizon: int | None = None) -> Any:
-    """The shield for a method name (validated)."""
-    if method not in METHODS:
-        raise ValueError(f"method={method!r} is unknown; choose from {', '.join(METHODS)}.")
-    from mamps.shield import Shield
-
+    """The shield for a method name (one of `mamps.shield.METHODS`, checked by `Shield`)."""
     return Shield(world, method=method, horizon=horizon)

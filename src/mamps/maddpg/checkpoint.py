@@ -13,6 +13,7 @@ import hashlib
 import io
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -133,19 +134,24 @@ def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[s
     ]
 
 
-SHIELD_ONLY_FIELDS = ("backup_policy",)
-"""World fields that only the shield reads: a policy runs in a world that differs in them."""
+POLICY_FREE_FIELDS = ("backup_policy", "safety", "margin", "broad_phase", "pair_capacity")
+"""World fields that a policy never reads (its observations do not depend on them): the
+shield's backup, the safety check and its margin, and how the shield computes its checks. A policy may be evaluated in a world that
+differs in them; a resumed training run may not."""
 
 
-def check_world(path: Path, header: Header, world: CarWorld) -> None:
+def check_world(
+    path: Path, header: Header, world: CarWorld, may_differ: Sequence[str] = POLICY_FREE_FIELDS
+) -> None:
     """Raise if the checkpoint was trained on a different world configuration.
 
-    Fields that only the shield reads (`SHIELD_ONLY_FIELDS`: the backup) may differ: any
-    policy can be shielded with any backup. Fields a file predates count as their defaults.
+    Fields in `may_differ` (default `POLICY_FREE_FIELDS`: any policy can be evaluated with
+    any backup and safety check) are not compared. Fields a file predates count as their
+    defaults.
     """
     have = dataclasses.asdict(header.world_config())
     want = dataclasses.asdict(world)
-    for name in SHIELD_ONLY_FIELDS:
+    for name in may_differ:
         have.pop(name, None)
         want.pop(name, None)
     diff = differences("world", have, want)

@@ -1,104 +1,127 @@
-"""`mamps train`: the command-line front of the MADDPG trainer."""
+"""`mamps train`: the command-line front of the MADDPG trainer, read by tyro from dataclasses.
+
+Every `TrainConfig` field is a flag (`--gamma`, `--batch-size`, ...), defaulting to the value
+of the chosen `--preset` for the given `--agents`; the world's flags come from
+`mamps.options`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any
 
-from mamps.cars import BackupName, CarWorld
-from mamps.maddpg.config import preset as make_preset
+import tyro
+
+from mamps.maddpg.config import PRESETS, TrainConfig, preset
+from mamps.options import RewardFlags, WorldFlags, build_world, dataclass_flags, flag_message
 
 
-def train_command(
-    agents: int,
-    obstacles: int,
-    out: Path,
-    preset: Literal["default", "paper"] = "default",
-    steps: int | None = None,
-    seed: int = 0,
-    resume: bool = False,
-    force: bool = False,
-    eval_episodes: int | None = None,
-    progress: bool = True,
-    max_minutes: float | None = None,
-    max_cpu_minutes: float | None = None,
-    collision_weight: float | None = None,
-    bonus_weight: float | None = None,
-    bonus_radius: float | None = None,
-    backup: BackupName = "swerve",
-    shield: Literal["none", "naive", "mamps"] = "none",
-    learn_from: Literal["executed", "proposed"] = "executed",
-    intervention_weight: float = 0.0,
-) -> Path:
-    """Train MADDPG in the default car world and write the run (metrics, checkpoints, curve).
+@dataclasses.dataclass(frozen=True)
+class TrainerFlags(TrainConfig):
+    """The trainer (defaults: the values of --preset for --agents).
 
-    Args:
-        agents: Number of agents N.
-        obstacles: Number of obstacles M.
-        out: Output folder; an existing, non-empty one needs --force or --resume.
-        preset: Trainer preset: "default" (ours, faster) or "paper" (the Appendix's values).
-        steps: Environment steps to train for (default: the preset's total_steps).
-        seed: Seed of the networks, the exploration and the worlds.
-        resume: Continue the run in `out` from its last checkpoint.
-        force: Delete `out` first if it exists.
-        eval_episodes: Held-out episodes per evaluation (default: the preset's).
-        progress: Show the progress bar.
-        max_minutes: Stop (checkpointed, resumable) after this many minutes of training.
-        max_cpu_minutes: Stop (checkpointed, resumable) after this much CPU time (all cores
-            together, counted across resumes).
-        collision_weight: The reward's lambda' (penalty per contact), default the world's 1.0.
-        bonus_weight: The reward's lambda (bonus at the goal), default the world's 1.0.
-        bonus_radius: The reward's epsilon (distance that earns the bonus), default 0.15.
-        backup: The world's backup policy: "swerve" (brake while steering away from the
-            nearest object ahead) or "brake" (the paper's, straight).
-        shield: Train under a shield: "none" (the paper's recipe), "naive" or "mamps".
-            Collection and the held-out evaluations (and so best_policy.eqx) run under it.
-        learn_from: With a shield, the action stored for learning: "executed" or "proposed".
-        intervention_weight: With a shield, reward penalty per agent-step whose proposal was
-            replaced by the backup.
+    The same fields as `TrainConfig`, validated as one after parsing, so that a refusal
+    names the flag.
     """
+
+    total_steps: Annotated[int, tyro.conf.arg(aliases=("--steps",))] = TrainConfig.total_steps
+    """Environment steps (summed over the parallel worlds) to train for."""
+
+    def __post_init__(self) -> None:
+        """Checked by `config()` instead."""
+
+    def config(self) -> TrainConfig:
+        """The validated `TrainConfig` of these flags."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
+        try:
+            return TrainConfig(**values)
+        except ValueError as err:
+            flags = dataclass_flags(TrainConfig, {"total_steps": "--steps"})
+            raise ValueError(flag_message(str(err), flags)) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainCommand:
+    """Train MADDPG in a car world and write the run (metrics, checkpoints, curve)."""
+
+    agents: int
+    """Number of agents N."""
+    obstacles: int
+    """Number of obstacles M."""
+    out: Path
+    """Output folder; an existing, non-empty one needs --force or --resume."""
+    world: WorldFlags = WorldFlags()
+    reward: RewardFlags = RewardFlags()
+    trainer: TrainerFlags = dataclasses.field(default_factory=lambda: trainer_flags("default", 3))
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint (with the same flags)."""
+    force: bool = False
+    """Delete --out first if it exists."""
+    progress: bool = True
+    """Show the progress bar."""
+    max_minutes: float | None = None
+    """Stop (checkpointed, resumable) after this many minutes of training."""
+    max_cpu_minutes: float | None = None
+    """Stop (checkpointed, resumable) after this much CPU time (all cores, across resumes)."""
+
+
+def train_default(args: Sequence[str]) -> TrainCommand:
+    """The defaults of `mamps train` for these arguments: the trainer of their --preset.
+
+    The preset's values depend on the number of agents (the paper's networks are deeper for
+    four), so both are read from `args` before tyro parses them; tyro checks them again.
+    """
+    name = _last_value(args, "--preset")
+    agents = _last_value(args, "--agents")
+    name = name if name in PRESETS else "default"
+    n = int(agents) if agents is not None and agents.isdigit() and int(agents) >= 1 else 3
+    return TrainCommand(
+        agents=tyro.MISSING,
+        obstacles=tyro.MISSING,
+        out=tyro.MISSING,
+        trainer=trainer_flags(name, n),
+    )
+
+
+def trainer_flags(name: str, n_agents: int) -> TrainerFlags:
+    """The flags' values of the preset `name` for `n_agents` agents."""
+    return TrainerFlags(**dataclasses.asdict(preset(name, n_agents)))
+
+
+def _last_value(args: Sequence[str], flag: str) -> str | None:
+    """The value of the last `flag VALUE` or `flag=VALUE` in `args`."""
+    value = None
+    for i, arg in enumerate(args):
+        if arg == flag and i + 1 < len(args):
+            value = args[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg[len(flag) + 1 :]
+    return value
+
+
+def train_command(cmd: TrainCommand) -> Path:
+    """Run `mamps train`: build and check the world and the trainer, then train into --out."""
     from mamps.maddpg.run import train
 
-    if steps is not None and (not isinstance(steps, int) or steps < 1):
-        raise ValueError(f"--steps {steps!r} is invalid: it must be an integer >= 1.")
-    world = CarWorld(n_agents=agents, n_obstacles=obstacles, backup_policy=backup)
-    reward: dict[str, Any] = {
-        k: v
-        for k, v in (
-            ("collision_weight", collision_weight),
-            ("bonus_weight", bonus_weight),
-            ("bonus_radius", bonus_radius),
-        )
-        if v is not None
-    }
-    world = dataclasses.replace(world, **reward)  # validated by CarWorld
-    overrides: dict[str, Any] = {
-        "seed": seed,
-        "shield": shield,
-        "learn_from": learn_from,
-        "intervention_weight": intervention_weight,
-    }
-    if steps is not None:
-        overrides["total_steps"] = steps
-    if eval_episodes is not None:
-        overrides["eval_episodes"] = eval_episodes
-    cfg = make_preset(preset, agents, **overrides)
-    if max_minutes is not None and not max_minutes > 0:
-        raise ValueError(f"--max-minutes {max_minutes!r} is invalid: it must be > 0.")
-    if max_cpu_minutes is not None and not max_cpu_minutes > 0:
-        raise ValueError(f"--max-cpu-minutes {max_cpu_minutes!r} is invalid: it must be > 0.")
-    max_seconds = None if max_minutes is None else 60 * max_minutes
-    max_cpu_seconds = None if max_cpu_minutes is None else 60 * max_cpu_minutes
+    fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
+    world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
+    cfg = cmd.trainer.config()
+    limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}
+    for flag, minutes in limits.items():
+        if minutes is not None and not minutes > 0:
+            raise ValueError(f"{flag} {minutes!r} is invalid: it must be > 0.")
     state = train(
         world,
         cfg,
-        Path(out),
-        resume=resume,
-        force=force,
-        progress=progress,
-        max_seconds=max_seconds,
-        max_cpu_seconds=max_cpu_seconds,
+        Path(cmd.out),
+        resume=cmd.resume,
+        force=cmd.force,
+        progress=cmd.progress,
+        max_seconds=None if cmd.max_minutes is None else 60 * cmd.max_minutes,
+        max_cpu_seconds=None if cmd.max_cpu_minutes is None else 60 * cmd.max_cpu_minutes,
     )
-    print(f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {out}")
-    return Path(out)
+    steps, updates = int(state.env_steps), int(state.updates)
+    print(f"trained {steps} env steps, {updates} updates; wrote {cmd.out}")
+    return Path(cmd.out)

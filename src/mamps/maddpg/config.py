@@ -4,29 +4,37 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 PresetName = Literal["default", "paper"]
-PRESETS: tuple[str, ...] = ("default", "paper")
-TRAIN_SHIELDS: tuple[str, ...] = ("none", "naive", "mamps")
-"""Shields a run can train under ("none": no shield, no checks)."""
-LEARN_FROM: tuple[str, ...] = ("executed", "proposed")
+PRESETS: tuple[str, ...] = get_args(PresetName)
+TrainShield = Literal["none", "naive", "mamps"]
+TRAIN_SHIELDS: tuple[str, ...] = get_args(TrainShield)
+"""Shields a run can train under ("none": no shield, no checks): the shield's methods
+(`mamps.shield.METHODS`) but "exact", whose 2^N checks are for evaluation."""
+LearnFrom = Literal["executed", "proposed"]
+LEARN_FROM: tuple[str, ...] = get_args(LearnFrom)
 """Which action a shielded transition stores."""
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Everything the MADDPG trainer needs besides the world. Saved as JSON with every run."""
+    """Everything the MADDPG trainer needs besides the world. Saved as JSON with every run.
 
-    preset: str = "default"
-    """Name of the preset these values came from (informational)."""
+    A shared network is fed in each agent's own order (the agents are interchangeable). Under
+    a shield (`shield`), every collected step executes the shielded actions (the world's
+    backup replaces the unrecoverable proposals), and a transition stores the action the
+    world took ("executed") or the exploration action before the shield ("proposed").
+    """
+
+    preset: PresetName = "default"
+    """The preset the other fields' defaults come from: "default" (ours) or "paper"."""
     hidden_width: int = 128
     """Units in each hidden layer of the actors and critics."""
     hidden_layers: int = 2
     """Hidden layers of the actors and critics (each followed by a ReLU)."""
     share_networks: bool = False
-    """One actor and one critic shared by all agents (fed in each agent's own order) instead
-    of one per agent; the agents are interchangeable, so each network sees N times the data."""
+    """One actor and one critic shared by all agents (N times the data each), not one per agent."""
     actor_lr: float = 1e-3
     """Adam learning rate of the actors."""
     critic_lr: float = 1e-3
@@ -61,16 +69,12 @@ class TrainConfig:
     """Environment steps between resumable checkpoints."""
     seed: int = 0
     """Seed of the networks, the exploration and the training worlds."""
-    shield: str = "none"
-    """Shield on the collected steps and the held-out evaluations: "none" (the paper's
-    unshielded training), "naive" or "mamps" (with the world's backup). With a shield every
-    collected step executes the shielded actions."""
-    learn_from: str = "executed"
-    """With a shield, the action a transition stores: "executed" (the shielded action the
-    world took) or "proposed" (the exploration action before the shield)."""
+    shield: TrainShield = "none"
+    """Shield on collection and held-out evaluations: "none" (the paper's), "naive", "mamps"."""
+    learn_from: LearnFrom = "executed"
+    """With a shield, the action a transition stores: "executed" or "proposed" (the policy's)."""
     intervention_weight: float = 0.0
-    """With a shield, subtracted from an agent's reward on each step its proposal was
-    replaced by the backup."""
+    """With a shield, subtracted from an agent's reward on each step the backup replaced it."""
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
@@ -93,6 +97,10 @@ class TrainConfig:
                 raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
         if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
             raise ValueError(f"warmup_steps={self.warmup_steps!r} must be an integer >= 0.")
+        if self.preset not in PRESETS:
+            raise ValueError(
+                f"preset={self.preset!r} is invalid: choose one of {', '.join(PRESETS)}."
+            )
         for name in ("actor_lr", "critic_lr", "reward_scale"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

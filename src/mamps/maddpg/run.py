@@ -16,7 +16,6 @@ import csv
 import dataclasses
 import json
 import math
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +32,7 @@ from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
 from mamps.maddpg.policy import policy_from_actors, save_policy
 from mamps.maddpg.train import TrainState, init_state, make_iteration, training_shield
+from mamps.outputs import output_folder
 
 COLUMNS = (
     "env_steps",
@@ -88,17 +88,7 @@ def _prepare_out(out: Path, resume: bool, force: bool) -> None:
         if not (out / CHECKPOINT).is_file():
             raise ValueError(f"cannot resume: {out / CHECKPOINT} does not exist.")
         return
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        if not force:
-            raise ValueError(
-                f"output folder {out} already exists and is not empty; pass "
-                f"--force to overwrite it or --resume to continue its run."
-            )
-        if out.is_dir():
-            shutil.rmtree(out)
-        else:
-            out.unlink()
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out, force, alternative=" or --resume to continue its run")
 
 
 def code_version() -> dict[str, Any]:
@@ -168,7 +158,7 @@ def load_train_state(path: Path, world: CarWorld, cfg: TrainConfig) -> TrainStat
     header, data = ckpt.read_header(path)
     if header.kind != "train":
         raise ValueError(f"checkpoint {path} holds a {header.kind}, not a resumable state.")
-    ckpt.check_world(path, header, world)
+    ckpt.check_world(path, header, world, may_differ=())  # the same world, backup included
     diff = ckpt.differences("train", header.train_config().to_json(), cfg.to_json())
     diff = [d for d in diff if not d.startswith("train.total_steps")]
     if diff:

@@ -1,0 +1,320 @@
+"""The `mamps` command as a user meets it: one-line errors, every config field a flag, the
+world's flags and their records, outputs never overwritten, and a light `import mamps`."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import pytest
+
+from mamps.cars import CarWorld
+from mamps.cli import main, parse
+from mamps.maddpg import checkpoint as ckpt
+from mamps.maddpg.command import TrainCommand
+from mamps.maddpg.config import TrainConfig, preset
+from mamps.maddpg.networks import init_actors
+from mamps.maddpg.policy import save_policy
+from mamps.options import flag_message
+from mamps.outputs import OutputExistsError, output_files, output_folder
+
+TINY_WORLD = CarWorld(n_agents=2, n_obstacles=1, arena_half_width=1.2, margin=0.03)
+
+
+def refused(capsys, args: list[str], status: int = 2) -> str:
+    """The message of a command that fails: one line on stderr, no traceback."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exited:
+        main(args)
+    assert exited.value.code == status
+    err = capsys.readouterr().err
+    assert err.startswith("mamps: error: ") and err.count("\n") == 1, err
+    return err.removeprefix("mamps: error: ").strip()
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+    """An untrained policy checkpoint for TINY_WORLD (written without training)."""
+    path = tmp_path_factory.mktemp("policy") / "policy.eqx"
+    cfg = TrainConfig(hidden_width=8, hidden_layers=1)
+    actors = init_actors(jax.random.PRNGKey(0), TINY_WORLD, cfg)
+    header = ckpt.Header("policy", dataclasses.asdict(TINY_WORLD), cfg.to_json(), 0, 0)
+    return save_policy(path, actors, header)
+
+
+# ----------------------------------------------------------------------------- errors
+
+EVALUATE = ["evaluate", "--episodes", "2"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([*EVALUATE, "--agents", "0", "--policy", "goal"], "--agents 0 is invalid"),
+        ([*EVALUATE, "--obstacles", "-1", "--policy", "goal"], "--obstacles -1 is invalid"),
+        ([*EVALUATE, "--policy", "nosuch"], "--policy 'nosuch' is unknown; choose one of"),
+        ([*EVALUATE, "--methods", "mamps,foo"], "unknown method foo; choose from none, naive"),
+        (["evaluate", "--episodes", "0"], "--episodes 0 is invalid: it must be an integer >= 1"),
+        ([*EVALUATE, "--horizon", "0", "--policy", "goal"], "--horizon 0 is invalid"),
+        ([*EVALUATE, "--margin", "-1", "--policy", "goal"], "--margin -1.0 is invalid"),
+        ([*EVALUATE, "--arena-half-width", "0", "--policy", "goal"], "--arena-half-width 0.0"),
+        (
+            [*EVALUATE, "--agents", "8", "--obstacles", "4", "--policy", "goal"],
+            "--arena-half-width 1.0 is too small to place 8 agents, their goals and 4 obstacles "
+            "without overlap; use --arena-half-width >= 1.055.",
+        ),
+        (
+            [*EVALUATE, "--agents", "13", "--obstacles", "0", "--arena-half-width", "3"]
+            + ["--policy", "goal", "--methods", "exact"],
+            "supports N <= 12; this system has N=13. Use --methods 'mamps'.",
+        ),
+        (
+            [*EVALUATE, "--policy", "maddpg", "--arena-half-width", "2"],
+            "--arena-half-width 2.0 contradicts",
+        ),
+        ([*EVALUATE, "--policy", "maddpg", "--agents", "5"], "no shipped policy for 5 agents"),
+        (
+            ["train", "--agents", "9", "--obstacles", "9", "--out", "never-written"],
+            "use --arena-half-width >= 1.270",
+        ),
+        (["train", "--agents", "1", "--obstacles", "0", "--out", "x", "--steps", "0"], "--steps 0"),
+        (
+            ["train", "--agents", "1", "--obstacles", "0", "--out", "x", "--batch-size", "99"]
+            + ["--buffer-size", "98"],
+            "--batch-size 99 exceeds --buffer-size 98",
+        ),
+        (
+            [
+                "train",
+                "--agents",
+                "1",
+                "--obstacles",
+                "0",
+                "--out",
+                "x",
+                "--learn-from",
+                "proposed",
+            ],
+            "only apply when training under a shield",
+        ),
+        (
+            ["train", "--agents", "1", "--obstacles", "0", "--out", "x", "--max-minutes", "0"],
+            "--max-minutes 0.0 is invalid",
+        ),
+    ],
+)
+def test_a_refused_input_is_one_line_and_status_2(capsys, tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)  # nothing is written, wherever it would go
+    assert message in refused(capsys, args)
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_corrupted_checkpoint_is_refused_in_one_line(capsys, tmp_path, policy_file):
+    broken = tmp_path / "broken.eqx"
+    data = policy_file.read_bytes()
+    broken.write_bytes(data[:-8] + bytes(8))
+    assert "is corrupted" in refused(capsys, [*EVALUATE, "--policy", str(broken)])
+    broken.write_bytes(b"not a checkpoint\n")
+    assert "header is unreadable" in refused(capsys, [*EVALUATE, "--policy", str(broken)])
+
+
+def test_outputs_are_never_overwritten_without_force(capsys, tmp_path):
+    report = tmp_path / "rows.json"
+    report.write_text("{}")
+    message = refused(capsys, [*EVALUATE, "--policy", "goal", "--json", str(report)])
+    assert (
+        message == f"refusing to overwrite {report}: it already exists; pass --force to replace it."
+    )
+    folder = tmp_path / "taken"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    for command in (["reproduce", "--out"], ["demo", "--out"]):
+        assert "refusing to overwrite" in refused(
+            capsys, [*command, str(folder), "--episodes", "2"]
+        )
+    train = ["train", "--agents", "1", "--obstacles", "0", "--out", str(folder)]
+    assert "pass --force to replace it or --resume to continue its run" in refused(capsys, train)
+    assert (folder / "notes.txt").read_text() == "mine"
+
+
+def test_a_failure_that_is_not_the_input_exits_1_and_debug_shows_the_traceback(capsys, monkeypatch):
+    from mamps import experiments
+
+    def diverge(*args, **kwargs):
+        raise FloatingPointError("the episodes diverged")
+
+    monkeypatch.setattr(experiments, "evaluate_setting", diverge)
+    message = refused(capsys, [*EVALUATE, "--policy", "goal"], status=1)
+    assert message.startswith("FloatingPointError: the episodes diverged") and "--debug" in message
+    with pytest.raises(FloatingPointError):
+        main([*EVALUATE, "--policy", "goal", "--debug"])
+    monkeypatch.setenv("MAMPS_DEBUG", "1")
+    with pytest.raises(ValueError, match="--episodes 0 is invalid"):
+        main(["evaluate", "--episodes", "0"])
+
+
+def test_flag_message_rewords_field_names_only():
+    flags = {"arena_half_width": "--arena-half-width", "n_agents": "--agents"}
+    message = "arena_half_width=1.0 is too small; use arena_half_width >= 2.0 (world.n_agents: 3)"
+    assert flag_message(message, flags) == (
+        "--arena-half-width 1.0 is too small; use --arena-half-width >= 2.0 (world.n_agents: 3)"
+    )
+
+
+def test_output_folder_and_files(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    assert output_folder(run) == run and run.is_dir()
+    (run / "old.csv").write_text("x")
+    with pytest.raises(OutputExistsError, match="refusing to overwrite"):
+        output_folder(run)
+    output_folder(run, force=True)
+    assert run.is_dir() and not any(run.iterdir())
+    (run / "old.csv").write_text("x")
+    monkeypatch.chdir(run)
+    with pytest.raises(OutputExistsError, match="holds the current directory"):
+        output_folder(tmp_path, force=True)
+    nested = tmp_path / "a" / "b.json"
+    assert output_files([None, nested]) == [nested] and nested.parent.is_dir()
+    nested.write_text("{}")
+    with pytest.raises(OutputExistsError, match="already exists"):
+        output_files([nested])
+    assert output_files([nested], force=True) == [nested]
+
+
+# ----------------------------------------------------------------------------- flags
+
+
+def test_every_trainer_field_is_a_flag_with_the_preset_as_default(capsys):
+    with pytest.raises(SystemExit) as exited:
+        main(["train", "--help"])
+    assert exited.value.code == 0
+    help_text = capsys.readouterr().out
+    for field in dataclasses.fields(TrainConfig):
+        assert "--" + field.name.replace("_", "-") in help_text, field.name
+    for flag in ("--agents", "--arena-half-width", "--safety", "--margin", "--backup", "--steps"):
+        assert flag in help_text
+    base = ["train", "--agents", "4", "--obstacles", "4", "--out", "runs/x"]
+    # The README's reproducible command gives the config it gave before tyro built it.
+    cmd = parse([*base, "--steps", "1550080", "--eval-episodes", "128"])
+    assert isinstance(cmd, TrainCommand)
+    assert cmd.trainer.config() == preset("default", 4, total_steps=1550080, eval_episodes=128)
+    paper = parse([*base, "--preset", "paper", "--gamma", "0.9", "--no-share-networks"])
+    assert paper.trainer.config() == preset("paper", 4, gamma=0.9)
+    assert paper.trainer.config().hidden_layers == 10  # the paper's depth for four agents
+    assert parse([*base, "--total-steps", "64"]).trainer.config().total_steps == 64
+
+
+def test_evaluate_flags_reach_the_world_and_every_record(tmp_path):
+    paths = {name: tmp_path / f"out.{name}" for name in ("json", "csv")}
+    main(
+        [
+            "evaluate",
+            *("--agents", "8", "--obstacles", "4", "--arena-half-width", "1.5"),
+            *("--safety", "sampled", "--margin", "0.03", "--backup", "brake"),
+            *("--policy", "goal", "--methods", "mamps", "--episodes", "2"),
+            *("--json", str(paths["json"]), "--csv", str(paths["csv"])),
+        ]
+    )
+    (row,) = json.loads(paths["json"].read_text())["rows"]
+    want = {"agents": 8, "obstacles": 4, "arena_half_width": 1.5, "safety": "sampled"}
+    want |= {"margin": 0.03, "backup": "brake"}
+    assert {k: row[k] for k in want} == want
+    assert row["pr_safe"] == 1.0 and row["certified_fraction"] == 1.0
+    with paths["csv"].open() as f:
+        episodes = list(csv.DictReader(f))
+    assert len(episodes) == 2
+    assert {(e["arena_half_width"], e["safety"], e["margin"]) for e in episodes} == {
+        ("1.5", "sampled", "0.03")
+    }
+
+
+def test_a_thousand_cars_fit_the_arena_the_flags_give():
+    from mamps.experiments import EvaluateCommand, _evaluation_world
+    from mamps.options import WorldFlags
+
+    cmd = EvaluateCommand(
+        agents=1024, obstacles=1024, world=WorldFlags(arena_half_width=16), policy="goal"
+    )
+    world = _evaluation_world(cmd)  # checked, nothing run
+    assert (world.n_agents, world.n_obstacles, world.arena_half_width) == (1024, 1024, 16)
+
+
+def test_the_demo_replaces_only_its_own_folder(tmp_path, monkeypatch):
+    from mamps import experiments
+    from mamps.demo import MARKER, DemoCommand, demo
+
+    forced = []
+
+    def reproduce(cmd):
+        forced.append(cmd.force)
+        return output_folder(cmd.out, cmd.force)
+
+    monkeypatch.setattr(experiments, "reproduce_command", reproduce)
+    out = tmp_path / "demo"
+    demo(DemoCommand(out=out))
+    assert (out / MARKER).is_file()
+    demo(DemoCommand(out=out))  # its own folder: replaced without --force
+    assert forced == [False, True]
+
+
+def test_a_checkpoint_keeps_its_world_but_its_safety_flags(capsys, tmp_path, policy_file):
+    report = tmp_path / "rows.json"
+    args = [*EVALUATE, "--policy", str(policy_file), "--methods", "none", "--json", str(report)]
+    main([*args, "--safety", "sampled", "--margin", "0.05"])
+    (row,) = json.loads(report.read_text())["rows"]
+    assert (row["agents"], row["obstacles"], row["arena_half_width"]) == (2, 1, 1.2)
+    assert (row["safety"], row["margin"]) == ("sampled", 0.05)
+    message = refused(capsys, [*args, "--force", "--arena-half-width", "2"])
+    assert message == f"--arena-half-width 2.0 contradicts {policy_file}, trained with 1.2."
+
+
+@pytest.mark.slow
+def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny = ["--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4"]
+    tiny += ["--buffer-size", "64", "--n-envs", "2", "--rollout-steps", "4"]
+    tiny += ["--updates-per-iter", "2", "--warmup-steps", "0", "--eval-episodes", "2"]
+    args = ["train", "--agents", "2", "--obstacles", "1", "--arena-half-width", "1.2"]
+    args += ["--safety", "sampled", "--margin", "0.03", "--out", str(out), "--no-progress", *tiny]
+    main([*args, "--backup", "brake", "--steps", "16"])
+    world = dataclasses.replace(TINY_WORLD, safety="sampled", backup_policy="brake")
+    config = json.loads((out / "config.json").read_text())
+    assert config["world"] == dataclasses.asdict(world)
+    assert config["train"]["hidden_width"] == 8 and config["train"]["total_steps"] == 16
+    for name in ("checkpoint.eqx", "policy.eqx", "best_policy.eqx"):
+        header, _ = ckpt.read_header(out / name)
+        assert header.world_config() == world and header.train == config["train"]
+    # A resumed run continues in the same world: the backup and the margin included.
+    message = refused(capsys, [*args, "--steps", "32", "--resume"])
+    assert "world.backup_policy: file has 'brake', expected 'swerve'" in message
+    message = refused(capsys, [*args, "--backup", "brake", "--margin", "0.04", "--resume"])
+    assert "world.margin: file has 0.03, expected 0.04" in message
+
+
+# ----------------------------------------------------------------------------- import
+
+
+def test_import_mamps_is_light_and_sets_synchronous_dispatch():
+    # In this process `import mamps` ran before any computation: JAX's CPU dispatch is
+    # synchronous unless the user opted out.
+    if os.environ.get("MAMPS_ASYNC_DISPATCH", "") in ("", "0"):
+        assert jax.config.values["jax_cpu_enable_async_dispatch"] is False
+    code = (
+        "import sys, jax, mamps\n"
+        "heavy = ['optax', 'matplotlib', 'PIL', 'tyro', 'mamps.maddpg', 'mamps.render']\n"
+        "print([m for m in heavy if m in sys.modules])\n"
+        "print(jax.config.values['jax_cpu_enable_async_dispatch'])\n"
+        "assert callable(mamps.load_policy) and callable(mamps.pettingzoo_env)\n"
+        "assert mamps.render.episode_gif and 'jaxmarl_env' in dir(mamps)\n"
+        "print(sorted(m for m in ('optax', 'mamps.maddpg') if m in sys.modules))\n"
+    )
+    env = {**os.environ, "MAMPS_ASYNC_DISPATCH": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert done.stdout.splitlines() == ["[]", "True", "['mamps.maddpg', 'optax']"]
