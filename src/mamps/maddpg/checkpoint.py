@@ -136,8 +136,8 @@ def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[s
 
 POLICY_FREE_FIELDS = ("backup_policy", "safety", "margin", "broad_phase", "pair_capacity")
 """World fields that a policy never reads (its observations do not depend on them): the
-shield's backup, the safety check and its margin, and how the shield computes its checks. A policy may be evaluated in a world that
-differs in them; a resumed training run may not."""
+shield's backup, the safety check and its margin, and how the shield computes its checks.
+A policy may be evaluated in a world that differs in them; a resumed training run may not."""
 
 
 def check_world(
