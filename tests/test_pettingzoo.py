@@ -32,6 +32,22 @@ def test_parallel_api_test_passes() -> None:
     pettingzoo_state_test(env, seed=3)
 
 
+def test_parallel_api_and_seed_tests_pass_with_a_shield() -> None:
+    def make() -> ParallelEnv:
+        return pettingzoo_env(n_agents=2, n_obstacles=1, episode_steps=30, shield="mamps")
+
+    env = make()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(env, num_cycles=100)
+    parallel_seed_test(make)
+    env.reset(seed=0)
+    *_, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    for info in infos.values():
+        assert set(info) == {"reached", "safe", "invalid_action", "intervened", "certified"}
+        assert all(type(v) is bool for v in info.values())
+
+
 def test_spaces_and_reset() -> None:
     env = pettingzoo_env(n_agents=3, n_obstacles=2, seed=1)
     world = env.world

@@ -1,8 +1,10 @@
 """A PettingZoo `ParallelEnv` over the car world: the numpy dict API for other MARL libraries.
 
-Dicts keyed by agent name exist only here; underneath, one jit-compiled function per world
-(and shield) takes the same shielded step (`mamps.episode.shielded_step`) as the trainer and
-the evaluation.
+Dicts keyed by agent name exist only here. Underneath, `env.step` is one call of one
+jit-compiled program per world and shield (`mamps.episode.shielded_step`, the trainer's and
+the evaluation's shielded step, then observations, rewards and infos) and one transfer of a
+single float32 buffer back to the host, which holds the next state too and is handed back
+to the next call.
 PettingZoo and Gymnasium are an optional extra (`pip install 'mamps[interop]'`) and are
 imported only when an environment is made.
 """
@@ -11,16 +13,15 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
-from mamps.episode import shielded_step
+from mamps.interop._transition import Transition, make_shield, start, transition
 
 if TYPE_CHECKING:
     from pettingzoo import ParallelEnv
@@ -28,46 +29,86 @@ if TYPE_CHECKING:
 RENDER_MODES = ("rgb_array",)
 
 
-class _Transition(eqx.Module):
-    """What one env step computes on the device, fetched to the host in one transfer."""
+class _Layout:
+    """Where a step's results lie in the one float32 buffer fetched to the host per step.
 
-    state: CarState  # the next state
-    obs: Array  # (N, obs_dim) float32
-    reward: Array  # (N,) float32
-    reached: Array  # (N,) bool
-    safe: Array  # (N,) bool: world.safe_step over the transition
-    invalid_action: Array  # (N,) bool: the proposed action was not finite
-    use_learned: Array  # (N,) bool: the shield kept the proposed action (True without one)
-    certified: Array  # () bool: the shield verified the result is recoverable (False without one)
-    truncated: Array  # () bool
+    The buffer is the next state (agents, goals, obstacles, t, invalid_action), then
+    observations, rewards and the per-agent flags, then the two scalar flags. Every value is
+    exact in float32 (positions are float32, t < 2**24, flags 0 or 1), so the state travels
+    through the buffer unchanged: the next step reads it back.
+    """
+
+    def __init__(self, world: CarWorld) -> None:
+        if world.episode_steps >= 2**24:
+            raise ValueError(
+                f"episode_steps={world.episode_steps} does not fit the env's float32 buffer; "
+                "use episode_steps < 2**24."
+            )
+        n, m = world.n_agents, world.n_obstacles
+        self.n, self.m, self.obs_dim = n, m, world.obs_dim
+        sizes = {
+            "agents": 4 * n,
+            "goals": 2 * n,
+            "obstacles": 2 * m,
+            "t": 1,
+            "last_invalid": n,
+            "obs": n * world.obs_dim,
+            "flags": 5 * n,  # reward, reached, safe, invalid_action, use_learned
+            "scalars": 2,  # certified, truncated
+        }
+        self.slices: dict[str, slice] = {}
+        offset = 0
+        for name, size in sizes.items():
+            self.slices[name] = slice(offset, offset + size)
+            offset += size
+
+    def pack(self, tr: Transition) -> Array:
+        """The buffer of `tr` (inside jit)."""
+        s = tr.state
+        f32 = jnp.float32
+        flags = jnp.stack(
+            [tr.reward, tr.reached, tr.safe, tr.invalid_action, tr.use_learned], axis=1
+        ).astype(f32)
+        parts = [
+            s.agents,
+            s.goals,
+            s.obstacles,
+            s.t,
+            s.invalid_action,
+            tr.obs,
+            flags,
+            jnp.stack([tr.certified, tr.truncated]),
+        ]
+        return jnp.concatenate([jnp.ravel(p).astype(f32) for p in parts])
+
+    def state(self, buf: Any) -> CarState:
+        """The state held in `buf` (a jax array inside jit, or the fetched numpy array)."""
+        n, m, sl = self.n, self.m, self.slices
+        return CarState(
+            agents=buf[sl["agents"]].reshape(n, 4),
+            goals=buf[sl["goals"]].reshape(n, 2),
+            obstacles=buf[sl["obstacles"]].reshape(m, 2),
+            t=buf[sl["t"]][0].astype(np.int32),
+            invalid_action=buf[sl["last_invalid"]] != 0,
+        )
 
 
 @functools.cache
-def _compiled(world: CarWorld, shield: str | None) -> tuple[Callable[..., Any], Callable[..., Any]]:
-    """jit-compiled reset and step for one world and shield method (cached across envs)."""
-    guard = None
-    if shield is not None:
-        from mamps.shield import Shield
+def _compiled(world: CarWorld, method: str | None) -> tuple[Callable[..., Any], ...]:
+    """jit-compiled reset and step for one world and shield method (cached across envs).
 
-        guard = Shield(world, method=shield)
+    `reset(key) -> (next key, buffer)` and `step(buffer, proposed) -> buffer`, the buffer laid
+    out by `_Layout`: one device call and one transfer per env step.
+    """
+    shield = make_shield(world, method)
+    layout = _Layout(world)
 
-    def reset(key: Array) -> tuple[CarState, Array, Array, Array]:
-        state = world.reset(key)
-        return state, world.observe(state), world.reached(state), world.safe(state)
+    def reset(key: Array) -> tuple[Array, Array]:
+        key, key_reset = jax.random.split(key)
+        return key, layout.pack(start(world, world.reset(key_reset)))
 
-    def step(state: CarState, proposed: Array) -> _Transition:
-        nxt, info = shielded_step(world, guard, state, proposed)
-        return _Transition(
-            state=nxt,
-            obs=world.observe(nxt),
-            reward=world.reward(state, info.actions, nxt),
-            reached=world.reached(nxt),
-            safe=world.safe_step(state, nxt),
-            invalid_action=nxt.invalid_action | ~jnp.all(jnp.isfinite(proposed), axis=-1),
-            use_learned=info.use_learned,
-            certified=info.certified,
-            truncated=world.truncated(nxt),
-        )
+    def step(buf: Array, proposed: Array) -> Array:
+        return layout.pack(transition(world, shield, layout.state(buf), proposed))
 
     return jax.jit(reset), jax.jit(step)
 
@@ -110,10 +151,11 @@ class _CarParallelEnv:
         }
         state_dim = 6 * world.n_agents + 2 * world.n_obstacles
         self.state_space = spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)
+        self._layout = _Layout(world)
         self._reset_fn, self._step_fn = _compiled(world, shield)
         self._key = _seed_key(seed)
-        self._state: CarState | None = None
-        self._highlight = np.zeros(world.n_agents, bool)
+        self._buf: np.ndarray | None = None  # the last step's buffer (see `_Layout`)
+        self._missing = np.full(2, np.nan, np.float32)  # a missing action: the backup
 
     # ----------------------------------------------------------------------------- API
 
@@ -132,16 +174,11 @@ class _CarParallelEnv:
         del options  # no options
         if seed is not None:
             self._key = _seed_key(seed)
-        self._key, key = jax.random.split(self._key)
-        state, obs, reached, safe = jax.device_get(self._reset_fn(key))
-        self._state = state
-        self._highlight = np.zeros(self.world.n_agents, bool)
+        self._key, buf = self._reset_fn(self._key)
+        self._buf = np.asarray(buf)
         self.agents = list(self.possible_agents)
-        infos = {
-            a: {"reached": bool(reached[i]), "safe": bool(safe[i]), "invalid_action": False}
-            for i, a in enumerate(self.agents)
-        }
-        return self._per_agent(obs), infos
+        obs, _, infos, _ = self._unpack(self._buf, with_shield=False)
+        return obs, infos
 
     def step(
         self, actions: dict[str, Any]
@@ -153,28 +190,15 @@ class _CarParallelEnv:
         dict[str, dict[str, Any]],
     ]:
         """Advance every agent one step; returns obs, rewards, terminations, truncations, infos."""
-        if self._state is None or not self.agents:
+        if self._buf is None or not self.agents:
             raise RuntimeError(
                 "step() called before reset() or after the episode ended; call reset() first."
             )
-        proposed = self._actions_array(actions)
-        out: _Transition = jax.device_get(self._step_fn(self._state, proposed))
-        self._state = out.state
-        truncated = bool(out.truncated)
-        self._highlight = ~np.asarray(out.use_learned)
-        infos: dict[str, dict[str, Any]] = {}
-        for i, a in enumerate(self.agents):
-            info = {
-                "reached": bool(out.reached[i]),
-                "safe": bool(out.safe[i]),
-                "invalid_action": bool(out.invalid_action[i]),
-            }
-            if self.shield is not None:
-                info["intervened"] = bool(not out.use_learned[i])
-                info["certified"] = bool(out.certified)
-            infos[a] = info
-        obs = self._per_agent(out.obs)
-        rewards = {a: float(out.reward[i]) for i, a in enumerate(self.agents)}
+        # The fetched buffer (under 1 KB) goes back in as the state, so `world_state`,
+        # `state()` and `render()` read the same copy without another transfer.
+        buf = np.array(self._step_fn(self._buf, self._actions_array(actions)))
+        self._buf = buf
+        obs, rewards, infos, truncated = self._unpack(buf, with_shield=self.shield is not None)
         terminations = dict.fromkeys(self.agents, False)
         truncations = dict.fromkeys(self.agents, truncated)
         if truncated:
@@ -183,22 +207,22 @@ class _CarParallelEnv:
 
     def render(self) -> np.ndarray | None:
         """An RGB image (H, W, 3) of the current state (render_mode "rgb_array")."""
-        if self.render_mode is None or self._state is None:
+        buf = self._buf
+        if self.render_mode is None or buf is None:
             return None
         from mamps.render import rgb_array
 
-        return rgb_array(
-            self.world, self._state, highlight=self._highlight if self.shield is not None else None
-        )
+        highlight = None
+        if self.shield is not None:
+            highlight = buf[self._layout.slices["flags"]].reshape(-1, 5)[:, 4] == 0
+        return rgb_array(self.world, self._layout.state(buf), highlight=highlight)
 
     def state(self) -> np.ndarray:
         """Global state: every agent's (x, y, v, theta), then goals, then obstacles."""
-        if self._state is None:
+        if self._buf is None:
             raise RuntimeError("state() called before reset(); call reset() first.")
-        s = self._state
-        return np.concatenate(
-            [np.ravel(s.agents), np.ravel(s.goals), np.ravel(s.obstacles)]
-        ).astype(np.float32)
+        sl = self._layout.slices
+        return self._buf[sl["agents"].start : sl["obstacles"].stop].copy()
 
     def close(self) -> None:
         """Nothing to release."""
@@ -206,32 +230,56 @@ class _CarParallelEnv:
     @property
     def world_state(self) -> CarState | None:
         """The current `CarState` (numpy leaves), for policies written against the world."""
-        return self._state
+        if self._buf is None:
+            return None
+        return jax.tree.map(np.copy, self._layout.state(self._buf))
 
     # ----------------------------------------------------------------------------- helpers
 
-    def _per_agent(self, rows: Any) -> dict[str, np.ndarray]:
-        rows = np.asarray(rows, np.float32)
-        return {a: rows[i] for i, a in enumerate(self.possible_agents) if a in self.agents}
+    def _unpack(
+        self, host: np.ndarray, with_shield: bool
+    ) -> tuple[dict[str, np.ndarray], dict[str, float], dict[str, dict[str, Any]], bool]:
+        """Observations, rewards, infos and the truncation flag of a buffer."""
+        sl, n = self._layout.slices, self._layout.n
+        obs_rows = host[sl["obs"]].reshape(n, self._layout.obs_dim)
+        flags = host[sl["flags"]].reshape(n, 5).tolist()
+        certified, truncated = host[sl["scalars"]].tolist()
+        obs, rewards, infos = {}, {}, {}
+        for i, agent in enumerate(self.possible_agents):
+            reward, reached, safe, invalid, use_learned = flags[i]
+            obs[agent] = obs_rows[i]
+            rewards[agent] = reward
+            info = {"reached": reached != 0, "safe": safe != 0, "invalid_action": invalid != 0}
+            if with_shield:
+                info["intervened"] = use_learned == 0
+                info["certified"] = certified != 0
+            infos[agent] = info
+        return obs, rewards, infos, truncated != 0
 
     def _actions_array(self, actions: dict[str, Any]) -> np.ndarray:
+        missing = self._missing
+        try:  # the common case: one (2,) action per agent, stacked without a Python check each
+            out = np.array([actions.get(a, missing) for a in self.possible_agents], np.float32)
+        except (TypeError, ValueError):
+            out = None
+        if out is None or out.shape != (self.world.n_agents, 2) or actions.keys() - self.agents:
+            self._check_actions(actions)
+        return out  # type: ignore[return-value]  # _check_actions raised otherwise
+
+    def _check_actions(self, actions: dict[str, Any]) -> NoReturn:
         unknown = set(actions) - set(self.agents)
         if unknown:
             raise ValueError(
                 f"actions for unknown or finished agents {sorted(unknown)}; "
                 f"live agents are {self.agents}."
             )
-        out = np.full((self.world.n_agents, 2), np.nan, np.float32)  # missing: the backup
-        for i, a in enumerate(self.possible_agents):
-            if a in actions:
-                act = np.asarray(actions[a], np.float32)
-                if act.shape != (2,):
-                    raise ValueError(
-                        f"action of {a} has shape {act.shape}; it must be (2,) "
-                        "[acceleration, steering]."
-                    )
-                out[i] = act
-        return out
+        for a, act in actions.items():
+            shape = np.shape(act)
+            if shape != (2,):
+                raise ValueError(
+                    f"action of {a} has shape {shape}; it must be (2,) [acceleration, steering]."
+                )
+        raise ValueError(f"actions {actions!r} are not numbers; each must be (2,) float32.")
 
 
 def _seed_key(seed: int | None) -> Array:
@@ -285,10 +333,7 @@ def pettingzoo_env(
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
         raise ValueError(f"seed={seed!r} must be an integer or None.")
     world = CarWorld(n_agents=n_agents, n_obstacles=n_obstacles, **world_kwargs)
-    if shield is not None:
-        from mamps.shield import Shield
-
-        Shield(world, method=shield)  # validates the method before anything is compiled
+    make_shield(world, shield)  # validates the method before anything is compiled
     try:
         cls = _env_class()
     except ImportError as err:
