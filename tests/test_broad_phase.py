@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamps import CarState, CarWorld, Shield, ShieldInfo, braking
+from mamps import CarState, CarWorld, Shield, ShieldInfo, braking, check_system
 from mamps.baselines import adversarial_policy, goal_policy, random_policy
 from mamps.geometry import sliding_windows, sweep_pairs
 
@@ -257,3 +257,10 @@ def test_broad_phase_configuration_errors() -> None:
     ).uses_broad_phase
     assert not CarWorld(n_agents=64, n_obstacles=4, arena_half_width=4).uses_broad_phase
     assert not CarWorld(backup_policy="brake").uses_broad_phase
+
+
+def test_check_system_compares_the_broad_phase_with_the_generic_rollout() -> None:
+    w = world(64)
+    states, _, _ = crowded_states(64, "swept", STATES[64])
+    few = jax.tree.map(lambda x: x[:16], states)
+    assert check_system(w, few) == {"states": 16, "agent_states": 16 * 64}
