@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.geometry import pairwise, segment_within
+from mamps.geometry import pairwise, segment_within, within
 
 F32 = jnp.float32
 BROAD_PHASE_MIN_AGENTS = 64
@@ -29,18 +29,44 @@ PLACEMENT_TRIES = 256
 BackupName = Literal["brake", "swerve"]
 BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve")
 """The car world's backup policies by name (see `CarWorld.backup_policy`)."""
+SLIP_ROUNDING = 2.0**-20
+"""Float32 rounding allowance per step and per metre of |x| + |y| in a disturbed world's
+predicted slip (see `CarWorld._slip_bound`); about 4 ulps."""
 PLACEMENT_DENSITY = 0.5
 """Largest fraction of the arena that the exclusion discs may cover (checked in the config)."""
 
 
 class CarState(eqx.Module):
-    """The state of a car world. Frozen; update with `eqx.tree_at` or `CarWorld` methods."""
+    """The state of a car world. Frozen; update with `eqx.tree_at` or `CarWorld` methods.
+
+    `slip` is zero for a state that is known (a reset, a stepped real world); a disturbed
+    world's prediction (`CarWorld.step` without a disturbance, what the shield simulates)
+    grows it to the radius around each (x, y) within which the car's true position lies.
+    """
 
     agents: Array  # (N, 4) float32: x, y, v, theta
     goals: Array  # (N, 2) float32: goal of agent i
     obstacles: Array  # (M, 2) float32: obstacle centres
     t: Array  # () int32: steps taken since reset
     invalid_action: Array  # (N,) bool: agent i sent a non-finite action on the last step
+    slip: Array  # (N,) float32: bound on the distance of car i from (x, y) (0: known exactly)
+
+    def __init__(
+        self,
+        agents: Array,
+        goals: Array,
+        obstacles: Array,
+        t: Array,
+        invalid_action: Array,
+        slip: Array | None = None,
+    ) -> None:
+        """All fields by name; `slip` defaults to zeros (a known state)."""
+        self.agents = agents
+        self.goals = goals
+        self.obstacles = obstacles
+        self.t = t
+        self.invalid_action = invalid_action
+        self.slip = jnp.zeros(jnp.shape(agents)[:-1], F32) if slip is None else slip
 
     @property
     def positions(self) -> Array:
@@ -124,6 +150,13 @@ class CarWorld:
     pair_capacity: int | None = None
     """Slots of the broad phase's candidate pair list (None: 4 (N + M)). A decision whose
     pairs do not fit runs the dense test instead (never a truncated list)."""
+    disturbance: float = 0.0
+    """D, the bound of the disturbance model: on each step a car's position after the Euler
+    update may move by any vector of length <= D v dt (v its speed at the start of the step,
+    a slip of at most a fraction D of the distance travelled; a car at rest is not moved).
+    0 is the exact world. A shield simulating this world certifies only what is recoverable
+    for every such disturbance (`step` without a disturbance predicts the set; see `slip`).
+    Needs backup_policy="brake" when > 0: the swerve's steering depends on the positions."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -192,6 +225,25 @@ class CarWorld:
             "broad_phase",
             self.broad_phase,
             '"auto" or "off" with backup_policy="swerve" (the broad phase serves "brake")',
+        )
+        _check(
+            math.isfinite(self.disturbance) and self.disturbance >= 0,
+            "disturbance",
+            self.disturbance,
+            "a finite number >= 0",
+        )
+        _check(
+            self.disturbance == 0 or self.backup_policy == "brake",
+            "backup_policy",
+            self.backup_policy,
+            '"brake" when disturbance > 0 (the robust check covers the straight braking '
+            "backup only: the swerve steers by the positions that slip moves)",
+        )
+        _check(
+            self.disturbance == 0 or self.broad_phase != "on",
+            "broad_phase",
+            self.broad_phase,
+            '"auto" or "off" when disturbance > 0 (the broad phase checks the nominal model)',
         )
         _check(
             self.pair_capacity is None
@@ -349,11 +401,17 @@ class CarWorld:
 
     # ----------------------------------------------------------------------------- dynamics
 
-    def step(self, state: CarState, actions: Array) -> CarState:
+    def step(self, state: CarState, actions: Array, disturbance: Array | None = None) -> CarState:
         """One Euler step of the kinematic bicycle; actions (N, 2) are [accel, steer].
 
         A non-finite action is replaced by the backup action (brake, straight) for that agent,
         and `invalid_action` of the returned state says which agents sent one.
+
+        `disturbance` (N, 2), the slip w_i of each car, is added to the positions after the
+        Euler update, each scaled down to the bound D v_i dt where it is longer (a non-finite
+        one counts as 0): the real, disturbed world. Without it the step is the model: the
+        nominal positions, and with D > 0 each `slip` grows by the bound (the set of positions
+        the car may be in), which is what the shield simulates.
         """
         # 1) sanitise and clip the actions
         actions = jnp.asarray(actions, F32)
@@ -368,13 +426,48 @@ class CarWorld:
         steer = jnp.clip(actions[:, 1], -self.max_steer, self.max_steer)
         # 2) integrate (explicit Euler, float32)
         agents = self._integrate(state.agents, accel, steer)
+        # 3) the disturbance: a given slip moves the positions; none grows the predicted set
+        slip = state.slip
+        if disturbance is not None:
+            agents = agents.at[:, :2].add(self._bounded(state, disturbance))
+        elif self.disturbance > 0:
+            slip = slip + self._slip_bound(state)
         return CarState(
             agents=agents,
             goals=state.goals,
             obstacles=state.obstacles,
             t=state.t + 1,
             invalid_action=invalid,
+            slip=slip,
         )
+
+    def _slip_bound(self, state: CarState) -> Array:
+        """(N,) how far a step from `state` may move each car off its Euler position.
+
+        D v dt, plus a float32 rounding allowance of SLIP_ROUNDING (1 + |x| + |y|) for a
+        moving car: two predictions from positions a slip apart round differently by a few
+        ulps per step, and the allowance keeps the prediction from the next real state inside
+        the one made from this state (the robust Theorem 1's induction; docs/shield.md).
+        """
+        p, v = state.positions, state.speeds
+        scale = F32(1) + jnp.abs(p[:, 0]) + jnp.abs(p[:, 1])
+        moving = v > 0
+        return jnp.where(
+            moving, F32(self.disturbance * self.dt) * v + F32(SLIP_ROUNDING) * scale, F32(0)
+        )
+
+    def _bounded(self, state: CarState, disturbance: Array) -> Array:
+        """The slips (N, 2), each scaled to length <= D v dt (non-finite ones: 0)."""
+        w = jnp.asarray(disturbance, F32)
+        if w.shape != (self.n_agents, 2):
+            raise ValueError(
+                f"disturbance has shape {w.shape}; this world needs {(self.n_agents, 2)}."
+            )
+        w = jnp.where(jnp.all(jnp.isfinite(w), axis=-1, keepdims=True), w, F32(0))
+        bound = F32(self.disturbance * self.dt) * state.speeds
+        length = jnp.sqrt(jnp.sum(w * w, axis=-1))
+        shrink = jnp.where(length > bound, bound / jnp.maximum(length, F32(1e-30)), F32(1))
+        return w * shrink[:, None]
 
     def _euler(self, agents: Array, accel: Array, steer: Array, sincos: _SinCos) -> Array:
         """The Euler step's formula over any leading axes, with `sincos` for the heading."""
@@ -508,26 +601,50 @@ class CarWorld:
         check, obstacles included).
         """
         n, m = self.n_agents, self.n_obstacles
-        clear = np.concatenate(
-            [
-                np.full(n, self.agent_clearance, np.float32),
-                np.full(m, self.obstacle_clearance, np.float32),
-            ]
-        )
+        clear = self._clear_lengths()
         mask = np.concatenate([~np.eye(n, dtype=bool), np.ones((n, m), bool)], axis=1)
         return clear * clear, mask
 
-    def _contacts(self, state: CarState) -> Array:
-        """(N, N + M) bool: agent i is closer than the clearance to agent j / obstacle k."""
+    def _clear_lengths(self) -> np.ndarray:
+        """Clearances (N + M,) float32 to [agents..., obstacles...] (unsquared)."""
+        return np.concatenate(
+            [
+                np.full(self.n_agents, self.agent_clearance, np.float32),
+                np.full(self.n_obstacles, self.obstacle_clearance, np.float32),
+            ]
+        )
+
+    def _thresholds(self, slip: Array) -> Array | np.ndarray:
+        """Squared contact distances (N + M,), or (N, N + M) inflated by the slips.
+
+        With disturbance 0 the clearances alone (`slip` is ignored). Else pair (i, j) is
+        tested against (c_ij + slip_i + slip_j)^2 and (i, obstacle k) against
+        (c_ik + slip_i)^2: the true positions lie within the slips of the nominal ones.
+        """
+        if self.disturbance == 0:
+            return self._clearances()[0]
+        clear = self._clear_lengths()  # squared: `clear_sq`, so zero slips test the same
+        others = jnp.concatenate([slip, jnp.zeros(self.n_obstacles, F32)])
+        reach = clear[None] + slip[:, None] + others[None]
+        return reach * reach
+
+    def _contacts(self, state: CarState, robust: bool = True) -> Array:
+        """(N, N + M) bool: agent i is closer than the clearance to agent j / obstacle k.
+
+        `robust`: the clearance inflated by the slips (see `_thresholds`); else the bare one.
+        """
         clear_sq, mask = self._clearances()
+        limit = self._thresholds(state.slip) if robust else clear_sq
         p = state.positions
         dx, dy = pairwise(p, jnp.concatenate([p, state.obstacles]))
-        return (dx * dx + dy * dy < clear_sq) & mask
+        return within(dx, dy, limit) & mask
 
     def safe(self, state: CarState) -> Array:
         """bool[N]: agent i is clear of every robot and obstacle at this state (X_safe^i).
 
-        Clear means d(p_i, p_j) >= 2 r_robot + m and d(p_i, z_k) >= r_robot + r_obs + m.
+        Clear means d(p_i, p_j) >= 2 r_robot + m and d(p_i, z_k) >= r_robot + r_obs + m,
+        for every position within the slips (disturbance > 0): each distance exceeds the
+        clearance by slip_i + slip_j (slip_i for an obstacle).
         """
         return ~jnp.any(self._contacts(state), axis=1)
 
@@ -536,14 +653,18 @@ class CarWorld:
 
         Sampled: safe at next_state. Swept: safe at every instant of the straight,
         constant-velocity Euler segments between the two states (closed-form closest approach).
+        With slips, each segment's clearance is inflated by the larger slip of its two ends:
+        a point of the segment between two true positions lies within that of the nominal
+        segment's point.
         """
         if self.safety == "sampled":
             return self.safe(next_state)
-        clear_sq, mask = self._clearances()
+        _, mask = self._clearances()
+        limit = self._thresholds(jnp.maximum(state.slip, next_state.slip))
         p0, p1, z = state.positions, next_state.positions, state.obstacles
         rel0 = pairwise(p0, jnp.concatenate([p0, z]))
         rel1 = pairwise(p1, jnp.concatenate([p1, z]))
-        return ~jnp.any(segment_within(*rel0, *rel1, clear_sq) & mask, axis=1)
+        return ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
 
     def stable(self, state: CarState) -> Array:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""
@@ -577,6 +698,8 @@ class CarWorld:
     @property
     def uses_broad_phase(self) -> bool:
         """Whether the shield's checks go through the braking broad phase."""
+        if self.disturbance > 0:
+            return False
         if self.broad_phase == "auto":
             return self.backup_policy == "brake" and self.n_agents >= BROAD_PHASE_MIN_AGENTS
         return self.broad_phase == "on"
@@ -640,7 +763,7 @@ class CarWorld:
         """
         del state, actions  # the paper's reward depends on the reached state only
         d = jnp.linalg.norm(next_state.positions - next_state.goals, axis=-1)
-        contacts = jnp.sum(self._contacts(next_state), axis=1)
+        contacts = jnp.sum(self._contacts(next_state, robust=False), axis=1)
         return (
             -d
             + F32(self.bonus_weight) * (d <= self.bonus_radius)

@@ -23,9 +23,13 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from mamps.cars import CarState, CarWorld
+from mamps.disturbances import Disturb
 
 Policy = Callable[[CarState, Array], Array]
 """`policy(state, key) -> actions (N, action_dim)`."""
+DISTURBANCE_STREAM = 0x5117
+"""`fold_in` tag of an episode key's disturbance stream (apart from its reset and policy
+keys, so that disturbing an episode changes nothing else about it)."""
 STUCK_STEPS = 100
 """An agent that never reached its goal and was at rest for this many final steps is stuck."""
 
@@ -40,12 +44,17 @@ class StepInfo(eqx.Module):
 
 
 def shielded_step(
-    world: CarWorld, shield: Any, state: CarState, proposed: Array
+    world: CarWorld,
+    shield: Any,
+    state: CarState,
+    proposed: Array,
+    disturbance: Array | None = None,
 ) -> tuple[CarState, StepInfo]:
     """Shield `proposed` at `state` and step `world` with the result.
 
     `shield` is a `mamps.Shield` (it simulates its own `shield.system`) or None: then the
     proposals are executed as they are, with no check (`iterations` 0, `certified` False).
+    `disturbance` (N, 2) is the slip the world's step applies (see `CarWorld.step`).
     """
     if shield is None:
         actions = jnp.asarray(proposed, jnp.float32)
@@ -60,7 +69,7 @@ def shielded_step(
         certified=jnp.asarray(certified, bool),
         iterations=jnp.asarray(iterations, jnp.int32),
     )
-    return world.step(state, actions), info
+    return world.step(state, actions, disturbance), info
 
 
 def auto_reset(world: CarWorld, state: CarState, key: Array) -> tuple[CarState, Array]:
@@ -97,28 +106,33 @@ class Episode(eqx.Module):
 
 
 def episode_fn(
-    world: CarWorld, policy: Policy, shield: Any, steps: int
+    world: CarWorld, policy: Policy, shield: Any, steps: int, disturb: Disturb | None = None
 ) -> Callable[[Array], Episode]:
     """`run(key) -> Episode` for one episode of `steps` shielded steps.
 
     `shield=None` runs the policy without a shield and without any recoverability check
     (`iterations` 0, `certified` False); method "none" instead reports what a check would say.
+    `disturb` draws each step's slips (`mamps.disturbances`), from a key of its own, so the
+    start states and the policy's randomness are those of the undisturbed episodes.
+    Safety is judged on the states the world reached, swept, with the bare clearances.
     """
-    judge = dataclasses.replace(world, safety="swept")
+    judge = dataclasses.replace(world, safety="swept", disturbance=0.0)
 
     def run(key: Array) -> Episode:
         key_reset, key_policy = jax.random.split(key)
+        key_disturb = jax.random.fold_in(key, DISTURBANCE_STREAM)
         start = world.reset(key_reset)
 
         def body(state: CarState, t: Array) -> tuple[CarState, StepRecord]:
             proposed = policy(state, jax.random.fold_in(key_policy, t))
-            nxt, info = shielded_step(world, shield, state, proposed)
+            w = None if disturb is None else disturb(state, jax.random.fold_in(key_disturb, t))
+            nxt, info = shielded_step(world, shield, state, proposed, w)
             record = StepRecord(
                 agents=nxt.agents,
                 actions=info.actions,
                 use_learned=info.use_learned,
                 safe=judge.safe_step(state, nxt),
-                safe_sampled=world.safe(nxt),
+                safe_sampled=judge.safe(nxt),
                 reached=world.reached(nxt),
                 reward=world.reward(state, info.actions, nxt),
                 iterations=info.iterations,
@@ -129,7 +143,7 @@ def episode_fn(
         _, records = jax.lax.scan(body, start, jnp.arange(steps))
         return Episode(
             start=start,
-            start_safe=world.safe(start),
+            start_safe=judge.safe(start),
             start_reached=world.reached(start),
             steps=records,
         )
@@ -143,7 +157,12 @@ def episode_keys(seed: int, episodes: int) -> Array:
 
 
 def run_episodes(
-    world: CarWorld, policy: Policy, shield: Any, keys: Array, steps: int | None = None
+    world: CarWorld,
+    policy: Policy,
+    shield: Any,
+    keys: Array,
+    steps: int | None = None,
+    disturb: Disturb | None = None,
 ) -> Episode:
     """Run a batch of episodes as one jit-compiled program; results as NumPy arrays.
 
@@ -152,7 +171,7 @@ def run_episodes(
     than one device here: 6.1 s against 4.2 s for 128 4A4O MAMPS episodes, so the command
     keeps JAX's single CPU device.)
     """
-    run = jax.vmap(episode_fn(world, policy, shield, steps or world.episode_steps))
+    run = jax.vmap(episode_fn(world, policy, shield, steps or world.episode_steps, disturb))
     devices = jax.local_devices()
     count = keys.shape[0]
     if len(devices) > 1 and count >= len(devices):

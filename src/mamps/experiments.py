@@ -5,10 +5,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +17,7 @@ import numpy as np
 import tyro
 
 from mamps.cars import BackupName, CarState, CarWorld
+from mamps.disturbances import make_disturbance
 from mamps.episode import Episode, episode_keys, run_episodes
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
 from mamps.named import SETTINGS, make_policy, make_shield
@@ -58,6 +60,15 @@ class EvaluateCommand:
     """Write the summary rows here."""
     csv: Path | None = None
     """Write the per-episode rows here."""
+    disturbance: float = 0.0
+    """D: on each step a car may slip by up to D times the distance it travels (0: the exact
+    world; > 0 needs --backup brake)."""
+    disturbance_mode: Literal["random", "adversarial"] = "random"
+    """How the slips are drawn: uniform in each car's disc, or each car pushed the full bound
+    towards its nearest robot or obstacle."""
+    shield_disturbance: Annotated[float | None, _hint("--disturbance")] = None
+    """D2, the disturbance bound the shields assume (a shield certifies what is recoverable
+    for every slip up to it)."""
     save_trajectories: Path | None = None
     """Write the episodes here (.npz; suffixed by method when several)."""
     force: bool = False
@@ -112,16 +123,26 @@ def evaluate_setting(
     seed: int,
     horizon: int | None = None,
     latency: bool = True,
+    shield_world: CarWorld | None = None,
+    disturbance_mode: str = "random",
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Episode]]:
     """Evaluate one setting and policy under several methods on the same paired episodes.
 
+    The shields simulate `shield_world` (default: `world`, which is the world stepped; a
+    disturbed world's slips are drawn by `disturbance_mode`, see `mamps.disturbances`).
     Returns the summary rows (the JSON schema), the per-episode rows and the episodes.
     """
     _check_episodes(episodes)
+    simulated = world if shield_world is None else shield_world
     try:  # every refusal before anything is compiled
-        shields = {method: make_shield(world, method, horizon) for method in methods}
+        shields = {method: make_shield(simulated, method, horizon) for method in methods}
     except ValueError as err:
         flags = {"method": "--methods", "horizon": "--horizon"}
+        raise ValueError(flag_message(str(err), flags)) from None
+    try:
+        disturb = make_disturbance(world, disturbance_mode)
+    except ValueError as err:
+        flags = {"disturbance_mode": "--disturbance-mode"}
         raise ValueError(flag_message(str(err), flags)) from None
     policy = make_policy(policy_name, world)
     keys = episode_keys(seed, episodes)
@@ -129,7 +150,7 @@ def evaluate_setting(
     per_episode: list[dict[str, Any]] = []
     runs: dict[str, Episode] = {}
     for method, shield in shields.items():
-        run = run_episodes(world, policy, shield, keys)
+        run = run_episodes(world, policy, shield, keys, disturb=disturb)
         rows = episode_rows(run)
         stats = summarize(rows)
         lat = _latency(world, policy, shield, run) if latency else (float("nan"),) * 2
@@ -141,14 +162,28 @@ def evaluate_setting(
             "margin": world.margin,
             "policy": policy_name,
             "method": method,
-            "backup": world.backup_policy,
+            "backup": simulated.backup_policy,
             "trained_shield": _trained_shield(policy_name, world),
             "seed": seed,
+            **disturbance_fields(world, simulated, disturbance_mode),
         }
         summary.append({**head, **stats, "latency_us_median": lat[0], "latency_us_p99": lat[1]})
         per_episode.extend({**head, **row} for row in rows)
         runs[method] = run
     return summary, per_episode, runs
+
+
+def disturbance_fields(world: CarWorld, shield_world: CarWorld, mode: str) -> dict[str, Any]:
+    """The disturbance columns of a row: D, the slips' mode and D2.
+
+    D is the world's bound, the mode how its slips were drawn ("none" when D is 0), and D2
+    the bound the shields assumed.
+    """
+    return {
+        "disturbance": world.disturbance,
+        "disturbance_mode": mode if world.disturbance > 0 else "none",
+        "shield_disturbance": shield_world.disturbance,
+    }
 
 
 def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
@@ -185,28 +220,40 @@ def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[f
     return decision_latency(shield, states, proposed)
 
 
-def write_trajectories(path: Path, world: CarWorld, run: Episode, method: str, policy: str) -> Path:
+def write_trajectories(
+    path: Path,
+    world: CarWorld,
+    run: Episode,
+    method: str,
+    policy: str,
+    shield_world: CarWorld | None = None,
+    disturbance_mode: str = "random",
+) -> Path:
     """Write one method's episodes as an .npz (positions, speeds, headings, actions, ...).
 
-    The file also names the method, the policy and the shield's backup (`world.backup_policy`).
+    The file also names the method, the policy, the shield's backup and the disturbance
+    columns of `disturbance_fields` (`shield_world` defaults to `world`).
     """
+    shield_world = world if shield_world is None else shield_world
+    extra = disturbance_fields(world, shield_world, disturbance_mode)
     agents = np.concatenate([run.start.agents[:, None], run.steps.agents], axis=1)
-    np.savez_compressed(
-        path,
-        positions=agents[..., :2],
-        speeds=agents[..., 2],
-        headings=agents[..., 3],
-        goals=run.start.goals,
-        obstacles=run.start.obstacles,
-        actions=run.steps.actions,
-        use_learned=run.steps.use_learned,
-        method=np.asarray(method),
-        policy=np.asarray(policy),
-        backup=np.asarray(world.backup_policy),
-        robot_radius=np.asarray(world.robot_radius),
-        obstacle_radius=np.asarray(world.obstacle_radius),
-        dt=np.asarray(world.dt),
-    )
+    arrays: dict[str, np.ndarray] = {
+        "positions": agents[..., :2],
+        "speeds": agents[..., 2],
+        "headings": agents[..., 3],
+        "goals": np.asarray(run.start.goals),
+        "obstacles": np.asarray(run.start.obstacles),
+        "actions": np.asarray(run.steps.actions),
+        "use_learned": np.asarray(run.steps.use_learned),
+        "method": np.asarray(method),
+        "policy": np.asarray(policy),
+        "backup": np.asarray(shield_world.backup_policy),
+        "robot_radius": np.asarray(world.robot_radius),
+        "obstacle_radius": np.asarray(world.obstacle_radius),
+        "dt": np.asarray(world.dt),
+    }
+    arrays.update({name: np.asarray(value) for name, value in extra.items()})
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # (stubs: allow_pickle)
     return path
 
 
@@ -264,9 +311,16 @@ def evaluate_command(cmd: EvaluateCommand) -> list[dict[str, Any]]:
     _check_episodes(cmd.episodes)
     traj_paths = _trajectory_paths(cmd.save_trajectories, names)
     output_files([cmd.json, cmd.csv, *traj_paths.values()], cmd.force)
-    world = _evaluation_world(cmd)
+    world, shield_world = _disturbed_worlds(cmd, _evaluation_world(cmd))
     summary, per_episode, runs = evaluate_setting(
-        world, cmd.policy, names, cmd.episodes, cmd.seed, cmd.horizon
+        world,
+        cmd.policy,
+        names,
+        cmd.episodes,
+        cmd.seed,
+        cmd.horizon,
+        shield_world=shield_world,
+        disturbance_mode=cmd.disturbance_mode,
     )
     print(markdown_table(summary), end="")
     if cmd.json is not None:
@@ -274,8 +328,28 @@ def evaluate_command(cmd: EvaluateCommand) -> list[dict[str, Any]]:
     if cmd.csv is not None:
         write_csv(cmd.csv, per_episode)
     for method, path in traj_paths.items():
-        write_trajectories(path, world, runs[method], method, cmd.policy)
+        write_trajectories(
+            path, world, runs[method], method, cmd.policy, shield_world, cmd.disturbance_mode
+        )
     return summary
+
+
+def _disturbed_worlds(cmd: EvaluateCommand, world: CarWorld) -> tuple[CarWorld, CarWorld]:
+    """The world stepped (--disturbance) and the one the shields simulate (--shield-...).
+
+    Refusals are worded in flag terms.
+    """
+    shield_d = cmd.disturbance if cmd.shield_disturbance is None else cmd.shield_disturbance
+    for flag, value in (("--disturbance", cmd.disturbance), ("--shield-disturbance", shield_d)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{flag} {value!r} is invalid: it must be a finite number >= 0.")
+    stepped = build_world(world, disturbance=float(cmd.disturbance))
+    try:
+        simulated = dataclasses.replace(world, disturbance=float(shield_d))
+    except ValueError as err:
+        flags = {**WORLD_FLAGS, "disturbance": "--shield-disturbance"}
+        raise ValueError(flag_message(str(err), flags)) from None
+    return stepped, simulated
 
 
 def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:

@@ -23,6 +23,7 @@ WORLD_FLAGS: dict[str, str] = {
     "safety": "--safety",
     "margin": "--margin",
     "backup_policy": "--backup",
+    "disturbance": "--disturbance",
     "collision_weight": "--collision-weight",
     "bonus_weight": "--bonus-weight",
     "bonus_radius": "--bonus-radius",

@@ -134,9 +134,17 @@ def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[s
     ]
 
 
-POLICY_FREE_FIELDS = ("backup_policy", "safety", "margin", "broad_phase", "pair_capacity")
+POLICY_FREE_FIELDS = (
+    "backup_policy",
+    "safety",
+    "margin",
+    "broad_phase",
+    "pair_capacity",
+    "disturbance",
+)
 """World fields that a policy never reads (its observations do not depend on them): the
-shield's backup, the safety check and its margin, and how the shield computes its checks.
+shield's backup, the safety check and its margin, how the shield computes its checks, and
+the disturbance bound.
 A policy may be evaluated in a world that differs in them; a resumed training run may not."""
 
 
