@@ -155,8 +155,8 @@ class CarWorld:
     update may move by any vector of length <= D v dt (v its speed at the start of the step,
     a slip of at most a fraction D of the distance travelled; a car at rest is not moved).
     0 is the exact world. A shield simulating this world certifies only what is recoverable
-    for every such disturbance (`step` without a disturbance predicts the set; see `slip`).
-    Needs backup_policy="brake" when > 0: the swerve's steering depends on the positions."""
+    for every such disturbance (`step` without a disturbance predicts the set; see `slip`);
+    with the swerve, only where its steering cannot change within the slips (`safe_step`)."""
 
     def __post_init__(self) -> None:
         """Validate the configuration before anything is compiled."""
@@ -231,13 +231,6 @@ class CarWorld:
             "disturbance",
             self.disturbance,
             "a finite number >= 0",
-        )
-        _check(
-            self.disturbance == 0 or self.backup_policy == "brake",
-            "backup_policy",
-            self.backup_policy,
-            '"brake" when disturbance > 0 (the robust check covers the straight braking '
-            "backup only: the swerve steers by the positions that slip moves)",
         )
         _check(
             self.disturbance == 0 or self.broad_phase != "on",
@@ -327,6 +320,8 @@ class CarWorld:
             np.asarray(a, np.float32) for a in (agents, goals, obstacles)
         )
         n, m = self.n_agents, self.n_obstacles
+        if obstacles_np.size == 0:  # `[]` for a world without obstacles
+            obstacles_np = obstacles_np.reshape(0, 2)
         for name, arr, shape in (
             ("agents", agents_np, (n, 4)),
             ("goals", goals_np, (n, 2)),
@@ -567,9 +562,12 @@ class CarWorld:
     def _swerve_steer(self, state: CarState) -> Array:
         """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer.
 
-        The nearest is the first index at the smallest distance (argmin's choice), found with
-        plain min-reductions: XLA's CPU argmin is a variadic reduction, a slow scalar path
-        (with it this pass cost 23x a braking rollout step at N = 64).
+        The nearest is the first index at the smallest distance (argmin's choice). With up
+        to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
+        whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 went
+        from 0.61 to 0.48 us); with more, plain min-reductions, since XLA's CPU variadic
+        reduction is a slow scalar path on long rows (argmin cost 23x a braking rollout step
+        at N = 64). Both give the same steering bit for bit.
         """
         _, mask = self._clearances()
         p, th = state.positions, state.headings
@@ -580,13 +578,86 @@ class CarWorld:
         left = -sin * dx + cos * dy
         candidate = mask & (ahead > 0)
         dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
-        index = jnp.arange(dist_sq.shape[1], dtype=jnp.int32)[None]
-        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
-        nearest = jnp.min(jnp.where(at_min, index, dist_sq.shape[1]), axis=1, keepdims=True)
-        side = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1)
-        any_ahead = jnp.any(candidate, axis=1)
-        away = jnp.where(side > 0, -F32(self.max_steer), F32(self.max_steer))
+        k = dist_sq.shape[1]
+
+        def nearer(a: tuple[Array, ...], b: tuple[Array, ...]) -> tuple[Array, ...]:
+            # (distance, index, on the left, anything ahead): the lexicographic min of
+            # (distance, index) with its side, and an OR; associative and commutative.
+            first = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+            return (
+                *(jnp.where(first, x, y) for x, y in zip(a[:3], b[:3], strict=True)),
+                a[3] | b[3],
+            )
+
+        if k <= 16:
+            index = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32)[None], dist_sq.shape)
+            operands = jax.lax.stop_gradient((dist_sq, index, left > 0, candidate))
+            init = (F32(jnp.inf), jnp.int32(k), False, False)
+            _, _, on_left, any_ahead = jax.lax.reduce(operands, init, nearer, (1,))
+        else:
+            index = jnp.arange(k, dtype=jnp.int32)[None]
+            at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
+            nearest = jnp.min(jnp.where(at_min, index, k), axis=1, keepdims=True)
+            on_left = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1) > 0
+            any_ahead = jnp.any(candidate, axis=1)
+        away = jnp.where(on_left, -F32(self.max_steer), F32(self.max_steer))
         return jnp.where(any_ahead, away, F32(0))
+
+    def recovers_within(self, state: CarState, steps: Array) -> Array:
+        """bool[N]: the backup is sure to stop car i safely within `steps` steps from `state`.
+
+        The shield's optional early decision (`mamps.system`), for the exact world only
+        (disturbance > 0: all False). Whatever the backup steers, a car's remaining path
+        is at most `_stopping_bounds`' reach, so every later position of car i lies in the
+        disc of that radius around its position. Car i is sure when its disc is farther than
+        the clearance from every other car's disc and from every obstacle, by an allowance of
+        1 mm per metre of the coordinates and reaches involved (float32 rounding over a
+        rollout is below 0.1 mm per metre), and its stop takes at most `steps` steps: then
+        no later step of car i can be unsafe (every point of a step between two points of
+        the discs is in them, swept or sampled), and it comes to rest in time.
+        """
+        if self.disturbance > 0:
+            return jnp.zeros(self.n_agents, bool)
+        _, mask = self._clearances()
+        n, m = self.n_agents, self.n_obstacles
+        clear = np.concatenate(
+            [
+                np.full(n, self.agent_clearance, np.float32),
+                np.full(m, self.obstacle_clearance, np.float32),
+            ]
+        )
+        p = state.positions
+        reach, stop_steps = self._stopping_bounds(state.speeds)
+        objects = jnp.concatenate([p, state.obstacles])
+        reaches = jnp.concatenate([reach, jnp.zeros(m, F32)])
+        size = jnp.sum(jnp.abs(objects), axis=1) + reaches  # (N + M,): |x| + |y| + reach
+        qx, qy = pairwise(p, objects)
+        slack = F32(1e-3) * (1 + size[:n, None] + size[None])
+        gap = reach[:, None] + reaches[None] + clear[None] + slack
+        apart = qx * qx + qy * qy >= gap * gap
+        return jnp.all(apart | ~mask, axis=1) & (stop_steps <= steps)
+
+    def _stopping_bounds(self, speeds: Array) -> tuple[Array, Array]:
+        """Upper bounds (N,) on the path length and on the steps to rest under the backup.
+
+        The slowest profile, which every backup step matches or beats: the speed falls by
+        d = max_accel dt above s = `swerve_slow_speed` and by f d at or below it (f =
+        `swerve_decel_fraction`; the brake: s = 0). Its Euler path from speed v (each step
+        moves v dt, the speed at its start) sums to at most (max(v, s)^2 - s^2) / (2 a) +
+        min(v, s)^2 / (2 f a) + (v + 2 d) dt / 2, in at most (max(v, s) - s) / d +
+        min(v, s) / (f d) + 1 steps; a few steps are added for float32 rounding.
+        """
+        v = jnp.abs(speeds)
+        a, dt = F32(self.max_accel), F32(self.dt)
+        d = a * dt
+        if self.backup_policy == "swerve":
+            s, f = F32(self.swerve_slow_speed), F32(self.swerve_decel_fraction)
+        else:
+            s, f = F32(0), F32(1)
+        hi, lo = jnp.maximum(v, s), jnp.minimum(v, s)
+        reach = (hi * hi - s * s) / (2 * a) + lo * lo / (2 * f * a) + (v + 2 * d) * dt / 2
+        stop_steps = ((hi - s) / d + lo / (f * d)) * F32(1.001) + 3
+        return reach, stop_steps
 
     # ----------------------------------------------------------------------------- safety
 
@@ -658,13 +729,51 @@ class CarWorld:
         segment's point.
         """
         if self.safety == "sampled":
-            return self.safe(next_state)
+            ok = self.safe(next_state)
+        else:
+            _, mask = self._clearances()
+            limit = self._thresholds(jnp.maximum(state.slip, next_state.slip))
+            p0, p1, z = state.positions, next_state.positions, state.obstacles
+            rel0 = pairwise(p0, jnp.concatenate([p0, z]))
+            rel1 = pairwise(p1, jnp.concatenate([p1, z]))
+            ok = ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
+        if self.disturbance > 0 and self.backup_policy == "swerve":
+            ok = ok & (self._swerve_determined(state) | (state.speeds == 0))
+        return ok
+
+    def _swerve_determined(self, state: CarState) -> Array:
+        """bool[N]: the swerve steers car i alike for every position within the slips.
+
+        The swerve's steering is a function of the positions, which slip moves: only where it
+        cannot change is a disturbed backup rollout the nominal one shifted by the slips (the
+        same speeds and headings), so that the slip-inflated checks bound it. Sufficient
+        conditions, by 1-Lipschitz margins with e_ij = slip_i + slip_j (slip_i for an
+        obstacle): nothing can be ahead (every `ahead_ij + e_ij <= 0`), or the nearest object
+        ahead n is surely ahead (`ahead_in > e_in`), surely on one side (`|left_in| > e_in`)
+        and surely nearest among every object that may be ahead (`d_in + e_in < d_ik - e_ik`).
+        Where the conditions fail, `safe_step` counts the car unsafe (conservative).
+        """
         _, mask = self._clearances()
-        limit = self._thresholds(jnp.maximum(state.slip, next_state.slip))
-        p0, p1, z = state.positions, next_state.positions, state.obstacles
-        rel0 = pairwise(p0, jnp.concatenate([p0, z]))
-        rel1 = pairwise(p1, jnp.concatenate([p1, z]))
-        return ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
+        p, th, r = state.positions, state.headings, state.slip
+        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))
+        dx, dy = -qx, -qy  # object j relative to car i, world frame
+        sin, cos = (a[:, None] for a in _sincos(th))
+        ahead = cos * dx + sin * dy
+        left = -sin * dx + cos * dy
+        e = r[:, None] + jnp.concatenate([r, jnp.zeros(self.n_obstacles, F32)])[None]
+        dist = jnp.sqrt(dx * dx + dy * dy)
+        nominal = mask & (ahead > 0)
+        possible = mask & (ahead + e > 0)
+        index = jnp.arange(dist.shape[1], dtype=jnp.int32)[None]
+        d_nominal = jnp.where(nominal, dist, jnp.inf)
+        at_min = d_nominal == jnp.min(d_nominal, axis=1, keepdims=True)
+        nearest = jnp.min(jnp.where(at_min, index, dist.shape[1]), axis=1, keepdims=True)
+        is_n = index == nearest
+        reach_n = jnp.sum(jnp.where(is_n, dist + e, F32(0)), axis=1, keepdims=True)
+        sure_n = jnp.any(is_n & (ahead > e) & (jnp.abs(left) > e), axis=1)
+        rivals = possible & ~is_n & (dist - e <= reach_n)
+        clear_ahead = ~jnp.any(possible, axis=1)
+        return jnp.where(jnp.any(nominal, axis=1), sure_n & ~jnp.any(rivals, axis=1), clear_ahead)
 
     def stable(self, state: CarState) -> Array:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""

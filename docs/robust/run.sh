@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The robust-MAMPS experiment (README "Robust MAMPS"): every number there comes from the
+# JSON rows this script writes into docs/robust/, summarised by docs/robust/summarise.py.
+# Run from the repository root: `bash docs/robust/run.sh` (about 30 min on 2 cores).
+set -euo pipefail
+out=docs/robust
+mamps=${MAMPS:-.venv/bin/mamps}
+episodes=${EPISODES:-200}
+
+# 1. Zero contacts under the robust shield, and contacts under the nominal one (D2 = 0):
+#    4A4O and 6A4O, adversarial / random / NaN policies, D = 0.05, adversarial slips.
+for setting in "4 4" "6 4"; do
+  set -- $setting
+  for policy in adversarial random nan; do
+    for d2 in 0.05 0; do
+      for backup in brake swerve; do
+        $mamps evaluate --agents "$1" --obstacles "$2" --policy "$policy" --methods mamps \
+          --episodes "$episodes" --backup "$backup" --disturbance 0.05 \
+          --disturbance-mode adversarial --shield-disturbance "$d2" --force \
+          --json "$out/guarantee_${1}a${2}o_${policy}_${backup}_d2_${d2}.json"
+      done
+    done
+  done
+done
+
+# 2. The price of robustness: the shield-trained 4A4O policy under MAMPS, D in
+#    {0, 0.01, 0.02, 0.05, 0.1}, both backups, both slip modes (D2 = D).
+for d in 0 0.01 0.02 0.05 0.1; do
+  for backup in swerve brake; do
+    for mode in adversarial random; do
+      if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi  # D = 0: no slips to draw
+      $mamps evaluate --agents 4 --obstacles 4 --policy maddpg-shielded --methods mamps \
+        --episodes "$episodes" --backup "$backup" --disturbance "$d" --disturbance-mode "$mode" \
+        --force --json "$out/price_${backup}_${mode}_d_${d}.json"
+    done
+  done
+done
+echo done

@@ -1,0 +1,97 @@
+"""Tables and the plot of the robust-MAMPS experiment, from the rows `docs/robust/run.sh` wrote.
+
+Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's two tables, writes
+docs/robust/price.png).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+DISTURBANCES = ("0", "0.01", "0.02", "0.05", "0.1")
+
+
+def row(name: str) -> dict | None:
+    """The summary row of docs/robust/NAME.json, or None if it was not run."""
+    path = HERE / f"{name}.json"
+    return json.loads(path.read_text())["rows"][0] if path.is_file() else None
+
+
+def guarantee_table() -> str:
+    """Robust (D2 = D) against nominal (D2 = 0) shields on a D = 0.05 world."""
+    lines = [
+        "| setting | policy | backup | shield assumes | Pr(safe) | agent-episodes with a contact"
+        " | certified | Pr(goal) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for setting in ("4a4o", "6a4o"):
+        for policy in ("adversarial", "random", "nan"):
+            for backup in ("brake", "swerve"):
+                for d2 in ("0.05", "0"):
+                    r = row(f"guarantee_{setting}_{policy}_{backup}_d2_{d2}")
+                    if r is None:
+                        continue
+                    trials = r["agents"] * r["episodes"]
+                    unsafe = round((1 - r["pr_safe"]) * trials)
+                    lines.append(
+                        f"| {setting.upper()} | {policy} | {backup} | D2 = {d2} "
+                        f"| {r['pr_safe']:.3f} | {unsafe} of {trials} "
+                        f"| {r['certified_fraction']:.3f} | {r['pr_goal']:.3f} |"
+                    )
+    return "\n".join(lines)
+
+
+def price_table() -> tuple[str, dict]:
+    """Pr(goal) against D (D2 = D), and the plotted series."""
+    series: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    lines = [
+        "| D | swerve, adversarial slips | swerve, random | brake, adversarial | brake, random |",
+        "|---|---|---|---|---|",
+    ]
+    for d in DISTURBANCES:
+        cells = []
+        for backup in ("swerve", "brake"):
+            for mode in ("adversarial", "random"):
+                r = row(f"price_{backup}_{'adversarial' if d == '0' else mode}_d_{d}")
+                if r is None:
+                    cells.append("-")
+                    continue
+                lo, hi = r["pr_goal_ci"]
+                cells.append(f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] (safe {r['pr_safe']:.3f})")
+                series.setdefault((backup, mode), []).append((float(d), r["pr_goal"]))
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return "\n".join(lines), series
+
+
+def plot(series: dict) -> Path:
+    """docs/robust/price.png: Pr(goal) against D per backup and slip mode."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for (backup, mode), points in sorted(series.items()):
+        xs, ys = zip(*points, strict=True)
+        style = "-" if mode == "adversarial" else "--"
+        ax.plot(xs, ys, style, marker="o", label=f"{backup}, {mode} slips")
+    ax.set_xlabel("disturbance bound D (slip / distance travelled)")
+    ax.set_ylabel("Pr(goal), MAMPS with D2 = D")
+    ax.set_ylim(0, 1)
+    ax.set_title("4A4O shield-trained policy: the price of robustness")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = HERE / "price.png"
+    fig.savefig(path, dpi=120)
+    return path
+
+
+if __name__ == "__main__":
+    print(guarantee_table())
+    print()
+    table, series = price_table()
+    print(table)
+    print(f"\nwrote {plot(series)}")

@@ -1,0 +1,355 @@
+"""Robust MAMPS: the guarantee under slips within the declared bound (issue 14).
+
+A `CarWorld(disturbance=D)` moves each car after its Euler update by any slip of length
+<= D v dt; a shield simulating a world with bound D2 certifies only what is recoverable for
+every slip up to D2. Tested here: the robust Theorem 1 as a hypothesis property (stable
+starts, hostile policies, adversarial and random slips: never unsafe, always certified),
+that D = 0 is today's world and shield bit for bit, that a shield assuming less than the
+world does (D2 < D) lets a car be pushed into an obstacle, the swerve's determinacy rule, and
+the command line's flags, records and refusals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from mamps import baselines
+from mamps.cars import CarState, CarWorld
+from mamps.cli import main
+from mamps.disturbances import adversarial_slip, make_disturbance, random_slip
+from mamps.episode import episode_keys, outcomes, run_episodes, shielded_step
+from mamps.shield import Shield
+
+STEPS = 120
+"""Episode length of the property's episodes (past the first encounters of 4A4O)."""
+
+
+@functools.cache
+def robust_episodes(backup: str, mode: str, disturbance: float, policy: str):
+    """One compiled program: a batch of 4A4O episodes under robust MAMPS (D2 = D)."""
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup, disturbance=disturbance)
+    shield = Shield(world, method="mamps")
+    disturb = make_disturbance(world, mode)
+    act = baselines.SCRIPTED[policy](world)
+
+    def run(keys: jax.Array):
+        return run_episodes(world, act, shield, keys, steps=STEPS, disturb=disturb)
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def moving_states() -> CarState:
+    """96 mid-episode 4A4O states (16 episodes x 6 times) of the adversarial policy under
+    robust MAMPS with random slips (D = 0.1): cars in motion among each other."""
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy="brake", disturbance=0.1)
+    runs = run_episodes(
+        world,
+        baselines.adversarial_policy(world),
+        Shield(world, method="mamps"),
+        episode_keys(3, 16),
+        steps=60,
+        disturb=random_slip(world),
+    )
+    agents = runs.steps.agents[:, 9::10].reshape(-1, 4, 4)
+    count = agents.shape[0]
+    assert np.mean(agents[..., 2] > 0.2) > 0.15  # cars in motion: the rollouts are long
+    return CarState(
+        agents=jnp.asarray(agents),
+        goals=jnp.asarray(np.repeat(runs.start.goals, 6, axis=0)),
+        obstacles=jnp.asarray(np.repeat(runs.start.obstacles, 6, axis=0)),
+        t=jnp.zeros(count, jnp.int32),
+        invalid_action=jnp.zeros(agents.shape[:2], bool),
+    )
+
+
+@pytest.mark.parametrize(
+    ("backup", "disturbance"), [("brake", 0.1), ("swerve", 0.05)], ids=["brake", "swerve"]
+)
+@pytest.mark.parametrize("mode", ["adversarial", "random"])
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_robust_theorem_1(backup, disturbance, mode, seed):
+    """From stable starts, under slips within the bound: never unsafe, every step certified.
+
+    The adversarial policy (full throttle at the nearest car) keeps the shield at work on
+    every step; the NaN policy is in the experiment (docs/robust).
+    """
+    policy = "adversarial"
+    run = robust_episodes(backup, mode, disturbance, policy)
+    episodes = run(episode_keys(seed, 8))
+    out = outcomes(episodes)
+    assert bool(np.all(out.safe)), f"a contact under robust MAMPS (seed {seed})"
+    assert bool(np.all(episodes.steps.certified))
+    # the slips were real: the disturbed world left the nominal one
+    if policy == "adversarial":
+        assert np.any(episodes.steps.agents[..., 2] > 0)
+
+
+def test_robust_decisions_hold_for_every_slip_sequence(moving_states):
+    """A certified decision's backup rollout stays safe under many slip sequences.
+
+    For each state, the shield's actions, then the backup, stepped with adversarial, random
+    and extreme (full bound, random direction) slips for the whole horizon, judged with the
+    bare swept check.
+    """
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy="brake", disturbance=0.1)
+    shield = Shield(world, method="mamps")
+    judge = dataclasses.replace(world, disturbance=0.0)
+    policy = baselines.adversarial_policy(world)
+    states, count = moving_states, moving_states.agents.shape[0]
+
+    def extreme(state, key):
+        angle = jax.random.uniform(key, (world.n_agents,), minval=-jnp.pi, maxval=jnp.pi)
+        bound = world.disturbance * world.dt * state.speeds
+        return bound[:, None] * jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+
+    def tail(state, key, disturb):
+        proposed = policy(state, key)
+        actions, info = shield(state, proposed)
+
+        def body(carry, k):
+            s, a, ok = carry
+            nxt = world.step(s, a, disturb(s, k))
+            ok = ok & judge.safe_step(s, nxt)
+            return (nxt, world.backup(nxt), ok), None
+
+        start = (state, actions, jnp.ones(world.n_agents, bool))
+        keys = jax.random.split(key, world.recovery_horizon)
+        (last, _, ok), _ = jax.lax.scan(body, start, keys)
+        return info.certified, ok, last.speeds
+
+    for disturb in (adversarial_slip(world), random_slip(world), extreme):
+        check = jax.jit(jax.vmap(lambda s, k, d=disturb: tail(s, k, d)))
+        certified, ok, speeds = check(states, jax.random.split(jax.random.key(0), count))
+        assert bool(jnp.all(certified))
+        assert bool(jnp.all(ok)), np.argwhere(~np.asarray(ok))
+        assert bool(jnp.all(speeds == 0))
+
+
+def test_a_shield_assuming_less_than_the_world_lets_a_car_crash():
+    """D2 = 0 on a D = 0.1 world: pushed towards the obstacle, a car hits it; D2 = D: never.
+
+    One car driven at an obstacle at full throttle (the adversarial policy with one agent);
+    the nominal shield brakes at the last recoverable moment, the slips push the car on.
+    """
+    world = CarWorld(
+        n_agents=1, n_obstacles=1, backup_policy="brake", disturbance=0.1, episode_steps=200
+    )
+    start = world.make_state(
+        agents=[[-0.8, 0.0, 0.0, 0.0]], goals=[[-0.8, 0.6]], obstacles=[[0.5, 0.0]]
+    )
+    policy = baselines.adversarial_policy(world)
+    disturb = adversarial_slip(world)
+    judge = dataclasses.replace(world, disturbance=0.0)
+
+    def contacts(shield_disturbance: float) -> int:
+        shield = Shield(dataclasses.replace(world, disturbance=shield_disturbance), "mamps")
+
+        def body(state, t):
+            key = jax.random.key(t)
+            nxt, info = shielded_step(world, shield, state, policy(state, key), disturb(state, key))
+            return nxt, (~judge.safe_step(state, nxt)[0], info.certified)
+
+        _, (unsafe, _) = jax.lax.scan(body, start, jnp.arange(200))
+        return int(jnp.sum(unsafe))
+
+    assert contacts(0.0) > 0
+    assert contacts(0.1) == 0
+
+
+def test_zero_disturbance_is_todays_world(moving_states):
+    """D = 0: slips in a state are ignored and given slips are scaled to nothing, so the
+    steps, the safety checks and the shield's decisions are those of the exact world."""
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    assert world.disturbance == 0
+    exact = moving_states
+    slipped = CarState(
+        agents=exact.agents,
+        goals=exact.goals,
+        obstacles=exact.obstacles,
+        t=exact.t,
+        invalid_action=exact.invalid_action,
+        slip=jax.random.uniform(jax.random.key(2), exact.slip.shape),
+    )
+    count = exact.agents.shape[0]
+    proposed = jax.random.uniform(jax.random.key(3), (count, 4, 2), minval=-1, maxval=1)
+    for method in ("mamps", "naive"):
+        decide = jax.jit(jax.vmap(Shield(world, method)))
+        a, info = decide(exact, proposed)
+        b, info_b = decide(slipped, proposed)
+        np.testing.assert_array_equal(a, b)
+        for name in ("use_learned", "recoverable", "certified", "iterations"):
+            np.testing.assert_array_equal(getattr(info, name), getattr(info_b, name))
+    np.testing.assert_array_equal(jax.vmap(world.safe)(exact), jax.vmap(world.safe)(slipped))
+    pushed = jax.vmap(world.step)(exact, proposed, jnp.ones((count, 4, 2)))
+    plain = jax.vmap(world.step)(exact, proposed)
+    np.testing.assert_array_equal(pushed.agents, plain.agents)
+    np.testing.assert_array_equal(plain.slip, exact.slip)
+
+
+def test_the_disturbed_step_and_its_prediction():
+    """Given slips move the positions by at most D v dt (non-finite ones: 0), and the
+    prediction's slip grows by that bound plus the rounding allowance, for moving cars only."""
+    world = CarWorld(n_agents=3, n_obstacles=1, backup_policy="brake", disturbance=0.2)
+    state = world.make_state(
+        agents=[[0.0, 0.0, 1.0, 0.0], [0.5, 0.5, 0.0, 1.0], [-0.5, 0.5, 2.0, 2.0]],
+        goals=[[0.0, 0.8], [0.8, 0.0], [-0.8, -0.8]],
+        obstacles=[[0.4, -0.4]],
+    )
+    actions = jnp.zeros((3, 2))
+    nominal = world.step(state, actions)
+    pushed = world.step(state, actions, jnp.asarray([[5.0, 0.0], [1.0, 1.0], [jnp.nan, 0.0]]))
+    bound = 0.2 * world.dt * np.array([1.0, 0.0, 2.0], np.float32)
+    moved = np.linalg.norm(np.asarray(pushed.agents[:, :2] - nominal.agents[:, :2]), axis=1)
+    np.testing.assert_allclose(moved, [bound[0], 0.0, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(pushed.slip, state.slip)
+    assert nominal.slip[1] == 0  # at rest: not moved, no slip
+    assert np.all(np.asarray(nominal.slip) >= bound)
+    assert np.all(np.asarray(nominal.slip) <= bound + 1e-5)
+    for disturb in (adversarial_slip(world), random_slip(world)):
+        w = disturb(state, jax.random.key(0))
+        assert np.all(np.linalg.norm(np.asarray(w), axis=1) <= bound * (1 + 1e-6))
+    towards = adversarial_slip(world)(state, jax.random.key(0))[0]  # nearest: the obstacle
+    np.testing.assert_allclose(towards / np.linalg.norm(towards), [0.7071068, -0.7071068])
+
+
+def test_slips_inflate_the_clearances():
+    """A pair just clear of the clearance is unsafe once its slips could close the gap."""
+    world = CarWorld(n_agents=2, n_obstacles=0, backup_policy="brake", disturbance=0.1)
+    gap = world.agent_clearance + 0.01
+    state = world.make_state(
+        agents=[[0.0, 0.0, 0.0, 0.0], [gap, 0.0, 0.0, np.pi]], goals=[[0, 1], [1, 1]], obstacles=[]
+    )
+    assert bool(jnp.all(world.safe(state)))
+    for slip, safe in (([0.004, 0.004], True), ([0.006, 0.005], False)):
+        s = CarState(
+            agents=state.agents,
+            goals=state.goals,
+            obstacles=state.obstacles,
+            t=state.t,
+            invalid_action=state.invalid_action,
+            slip=jnp.asarray(slip, jnp.float32),
+        )
+        assert bool(jnp.all(world.safe(s))) == safe
+        assert bool(jnp.all(world.safe_step(s, s))) == safe
+        assert bool(jnp.all(dataclasses.replace(world, safety="sampled").safe_step(s, s))) == safe
+
+
+def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
+    """An obstacle nearly dead ahead, or two at nearly the same distance: with slips that
+    could change the swerve's choice the step counts as unsafe; with small slips it does not."""
+    world = CarWorld(n_agents=1, n_obstacles=2, backup_policy="swerve", disturbance=0.05)
+    moving = [[0.0, 0.0, 1.0, 0.0]]
+
+    def determined(obstacles, slip):
+        s = world.make_state(agents=moving, goals=[[0.0, 0.9]], obstacles=obstacles)
+        s = CarState(
+            agents=s.agents,
+            goals=s.goals,
+            obstacles=s.obstacles,
+            t=s.t,
+            invalid_action=s.invalid_action,
+            slip=jnp.asarray([slip], jnp.float32),
+        )
+        return bool(world._swerve_determined(s)[0]), bool(world.safe_step(s, s)[0])
+
+    far = [0.9, -0.9]
+    assert determined([[0.6, 0.02], far], 0.01) == (True, True)  # clearly to the left
+    assert determined([[0.6, 0.02], far], 0.03) == (False, False)  # may be on either side
+    assert determined([[0.6, 0.3], [0.62, -0.3]], 0.005) == (True, True)  # nearest: sure
+    assert determined([[0.6, 0.3], [0.605, -0.3]], 0.01) == (False, False)  # could swap
+    assert determined([[-0.6, 0.0], [-0.5, 0.5]], 0.05) == (True, True)  # nothing ahead
+    assert determined([[0.02, 0.6], far], 0.05)[0] is False  # may come ahead
+    still = world.make_state(
+        agents=[[0.0, 0.0, 0.0, 0.0]], goals=[[0, 0.9]], obstacles=[[0.6, 0.0], far]
+    )
+    assert bool(world.safe_step(still, still)[0])  # at rest: its steering moves nothing
+
+
+def test_disturbance_flags_records_and_errors(tmp_path, capsys):
+    """--disturbance, --disturbance-mode and --shield-disturbance reach the rows and files."""
+    out, traj = tmp_path / "rows.json", tmp_path / "eps.npz"
+    args = ["evaluate", "--agents", "2", "--obstacles", "1", "--policy", "adversarial"]
+    args += ["--methods", "mamps", "--episodes", "2", "--backup", "brake"]
+    main(
+        [
+            *args,
+            "--disturbance",
+            "0.05",
+            "--disturbance-mode",
+            "adversarial",
+            "--shield-disturbance",
+            "0.02",
+            "--json",
+            str(out),
+            "--save-trajectories",
+            str(traj),
+        ]
+    )
+    row = json.loads(out.read_text())["rows"][0]
+    assert (row["disturbance"], row["disturbance_mode"], row["shield_disturbance"]) == (
+        0.05,
+        "adversarial",
+        0.02,
+    )
+    saved = np.load(traj)
+    assert float(saved["disturbance"]) == 0.05 and float(saved["shield_disturbance"]) == 0.02
+    assert str(saved["disturbance_mode"]) == "adversarial"
+    main([*args, "--json", str(out), "--force"])
+    row = json.loads(out.read_text())["rows"][0]
+    assert (row["disturbance"], row["disturbance_mode"], row["shield_disturbance"]) == (
+        0.0,
+        "none",
+        0.0,
+    )
+    for flag, value in (
+        ("--disturbance", "-0.1"),
+        ("--disturbance", "nan"),
+        ("--shield-disturbance", "inf"),
+        ("--shield-disturbance", "-1"),
+    ):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exited:
+            main([*args, flag, value])
+        assert exited.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"mamps: error: {flag} ") and "finite number >= 0" in err, err
+    with pytest.raises(ValueError, match="disturbance=-1"):
+        CarWorld(disturbance=-1.0)
+    with pytest.raises(ValueError, match="broad_phase"):
+        CarWorld(backup_policy="brake", broad_phase="on", disturbance=0.1)
+    assert not CarWorld(
+        n_agents=64, n_obstacles=0, arena_half_width=4.0, backup_policy="brake", disturbance=0.1
+    ).uses_broad_phase
+    with pytest.raises(ValueError, match="disturbance_mode"):
+        make_disturbance(CarWorld(), "sideways")
+
+
+@pytest.mark.parametrize("backup", ["brake", "swerve"])
+def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_states):
+    """`check_system` on a D > 0 world with slips in its states: stable within safe,
+    safe_step implies safe(next), step_checks agreement, and every agent unsafe or stable
+    within the horizon."""
+    from mamps import check_system
+
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup, disturbance=0.05)
+    s = moving_states
+    states = CarState(
+        agents=s.agents,
+        goals=s.goals,
+        obstacles=s.obstacles,
+        t=s.t,
+        invalid_action=s.invalid_action,
+        slip=jax.random.uniform(jax.random.key(0), s.slip.shape, maxval=0.02),
+    )
+    check_system(world, states)
