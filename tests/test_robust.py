@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import json
 
+import equinox as eqx
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -31,6 +32,11 @@ from mamps.shield import Shield
 
 STEPS = 120
 """Episode length of the property's episodes (past the first encounters of 4A4O)."""
+
+
+def with_slip(state: CarState, slip: jax.Array) -> CarState:
+    """`state` with its slips replaced."""
+    return eqx.tree_at(lambda s: s.slip, state, jnp.asarray(slip, jnp.float32))
 
 
 @functools.cache
@@ -173,14 +179,7 @@ def test_zero_disturbance_is_todays_world(moving_states):
     world = CarWorld(n_agents=4, n_obstacles=4)
     assert world.disturbance == 0
     exact = moving_states
-    slipped = CarState(
-        agents=exact.agents,
-        goals=exact.goals,
-        obstacles=exact.obstacles,
-        t=exact.t,
-        invalid_action=exact.invalid_action,
-        slip=jax.random.uniform(jax.random.key(2), exact.slip.shape),
-    )
+    slipped = with_slip(exact, jax.random.uniform(jax.random.key(2), exact.slip.shape))
     count = exact.agents.shape[0]
     proposed = jax.random.uniform(jax.random.key(3), (count, 4, 2), minval=-1, maxval=1)
     for method in ("mamps", "naive"):
@@ -232,14 +231,7 @@ def test_slips_inflate_the_clearances():
     )
     assert bool(jnp.all(world.safe(state)))
     for slip, safe in (([0.004, 0.004], True), ([0.006, 0.005], False)):
-        s = CarState(
-            agents=state.agents,
-            goals=state.goals,
-            obstacles=state.obstacles,
-            t=state.t,
-            invalid_action=state.invalid_action,
-            slip=jnp.asarray(slip, jnp.float32),
-        )
+        s = with_slip(state, jnp.asarray(slip, jnp.float32))
         assert bool(jnp.all(world.safe(s))) == safe
         assert bool(jnp.all(world.safe_step(s, s))) == safe
         assert bool(jnp.all(dataclasses.replace(world, safety="sampled").safe_step(s, s))) == safe
@@ -253,14 +245,7 @@ def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
 
     def determined(obstacles, slip):
         s = world.make_state(agents=moving, goals=[[0.0, 0.9]], obstacles=obstacles)
-        s = CarState(
-            agents=s.agents,
-            goals=s.goals,
-            obstacles=s.obstacles,
-            t=s.t,
-            invalid_action=s.invalid_action,
-            slip=jnp.asarray([slip], jnp.float32),
-        )
+        s = with_slip(s, jnp.asarray([slip], jnp.float32))
         return bool(world._swerve_determined(s)[0]), bool(world.safe_step(s, s)[0])
 
     far = [0.9, -0.9]
@@ -344,12 +329,5 @@ def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_state
 
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup, disturbance=0.05)
     s = moving_states
-    states = CarState(
-        agents=s.agents,
-        goals=s.goals,
-        obstacles=s.obstacles,
-        t=s.t,
-        invalid_action=s.invalid_action,
-        slip=jax.random.uniform(jax.random.key(0), s.slip.shape, maxval=0.02),
-    )
+    states = with_slip(s, jax.random.uniform(jax.random.key(0), s.slip.shape, maxval=0.02))
     check_system(world, states)

@@ -7,6 +7,14 @@ out=docs/robust
 mamps=${MAMPS:-.venv/bin/mamps}
 episodes=${EPISODES:-200}
 
+# One evaluation into one JSON file; a file already there is kept (the script resumes),
+# unless FORCE=1.
+run() {
+  local json=$1; shift
+  if [ -f "$json" ] && [ "${FORCE:-0}" != 1 ]; then echo "kept $json"; return; fi
+  $mamps evaluate "$@" --episodes "$episodes" --methods mamps --force --json "$json"
+}
+
 # 1. Zero contacts under the robust shield, and contacts under the nominal one (D2 = 0):
 #    4A4O and 6A4O, adversarial / random / NaN policies, D = 0.05, adversarial slips.
 for setting in "4 4" "6 4"; do
@@ -14,10 +22,9 @@ for setting in "4 4" "6 4"; do
   for policy in adversarial random nan; do
     for d2 in 0.05 0; do
       for backup in brake swerve; do
-        $mamps evaluate --agents "$1" --obstacles "$2" --policy "$policy" --methods mamps \
-          --episodes "$episodes" --backup "$backup" --disturbance 0.05 \
-          --disturbance-mode adversarial --shield-disturbance "$d2" --force \
-          --json "$out/guarantee_${1}a${2}o_${policy}_${backup}_d2_${d2}.json"
+        run "$out/guarantee_${1}a${2}o_${policy}_${backup}_d2_${d2}.json" \
+          --agents "$1" --obstacles "$2" --policy "$policy" --backup "$backup" \
+          --disturbance 0.05 --disturbance-mode adversarial --shield-disturbance "$d2"
       done
     done
   done
@@ -29,9 +36,8 @@ for d in 0 0.01 0.02 0.05 0.1; do
   for backup in swerve brake; do
     for mode in adversarial random; do
       if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi  # D = 0: no slips to draw
-      $mamps evaluate --agents 4 --obstacles 4 --policy maddpg-shielded --methods mamps \
-        --episodes "$episodes" --backup "$backup" --disturbance "$d" --disturbance-mode "$mode" \
-        --force --json "$out/price_${backup}_${mode}_d_${d}.json"
+      run "$out/price_${backup}_${mode}_d_${d}.json" --agents 4 --obstacles 4 \
+        --policy maddpg-shielded --backup "$backup" --disturbance "$d" --disturbance-mode "$mode"
     done
   done
 done
