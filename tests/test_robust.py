@@ -78,6 +78,7 @@ def moving_states() -> CarState:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("backup", "disturbance"), [("brake", 0.1), ("swerve", 0.05)], ids=["brake", "swerve"]
 )
@@ -101,6 +102,8 @@ def test_robust_theorem_1(backup, disturbance, mode, seed):
         assert np.any(episodes.steps.agents[..., 2] > 0)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("robust_states")
 def test_robust_decisions_hold_for_every_slip_sequence(moving_states):
     """A certified decision's backup rollout stays safe under many slip sequences.
 
@@ -173,6 +176,8 @@ def test_a_shield_assuming_less_than_the_world_lets_a_car_crash():
     assert contacts(0.1) == 0
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("robust_states")
 def test_zero_disturbance_is_todays_world(moving_states):
     """D = 0: slips in a state are ignored and given slips are scaled to nothing, so the
     steps, the safety checks and the shield's decisions are those of the exact world."""
@@ -261,6 +266,7 @@ def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
     assert bool(world.safe_step(still, still)[0])  # at rest: its steering moves nothing
 
 
+@pytest.mark.slow
 def test_disturbance_flags_records_and_errors(tmp_path, capsys):
     """--disturbance, --disturbance-mode and --shield-disturbance reach the rows and files."""
     out, traj = tmp_path / "rows.json", tmp_path / "eps.npz"
@@ -320,6 +326,8 @@ def test_disturbance_flags_records_and_errors(tmp_path, capsys):
         make_disturbance(CarWorld(), "sideways")
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("robust_states")
 @pytest.mark.parametrize("backup", ["brake", "swerve"])
 def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_states):
     """`check_system` on a D > 0 world with slips in its states: stable within safe,

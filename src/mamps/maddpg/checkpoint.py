@@ -136,6 +136,8 @@ def differences(name: str, have: dict[str, Any], want: dict[str, Any]) -> list[s
 
 POLICY_FREE_FIELDS = (
     "backup_policy",
+    "swerve_slow_speed",
+    "swerve_decel_fraction",
     "safety",
     "margin",
     "broad_phase",
@@ -143,7 +145,7 @@ POLICY_FREE_FIELDS = (
     "disturbance",
 )
 """World fields that a policy never reads (its observations do not depend on them): the
-shield's backup, the safety check and its margin, how the shield computes its checks, and
+shield's backup and its parameters, the safety check and its margin, how the shield computes its checks, and
 the disturbance bound.
 A policy may be evaluated in a world that differs in them; a resumed training run may not."""
 
