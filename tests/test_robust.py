@@ -266,6 +266,24 @@ def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
     assert bool(world.safe_step(still, still)[0])  # at rest: its steering moves nothing
 
 
+def test_a_slow_car_with_room_to_stop_need_not_know_its_steering():
+    """Undetermined steering is fine where the car's stopping disc (whatever it steers,
+    slips included) keeps clear of every other disc; a millimetre less room and it is not."""
+    world = CarWorld(n_agents=1, n_obstacles=1, backup_policy="swerve", disturbance=0.05)
+    speed, slip = 0.1, 0.02
+    reach, _ = world._stopping_bounds(jnp.asarray([speed], jnp.float32))
+    radius = float(reach[0]) * 1.05 + slip
+    for extra, clear in ((0.004, True), (-0.001, False)):
+        x = world.obstacle_clearance + radius + extra
+        s = world.make_state(
+            agents=[[0.0, 0.0, speed, 0.0]], goals=[[0.0, 0.9]], obstacles=[[x, 0.0]]
+        )
+        s = with_slip(s, [slip])
+        assert not bool(world._swerve_determined(s)[0])  # dead ahead: which way is unsure
+        assert bool(world._clear_whatever_it_steers(s)[0]) == clear
+        assert bool(world.safe_step(s, s)[0]) == clear
+
+
 @pytest.mark.slow
 def test_disturbance_flags_records_and_errors(tmp_path, capsys):
     """--disturbance, --disturbance-mode and --shield-disturbance reach the rows and files."""

@@ -603,6 +603,22 @@ class CarWorld:
         away = jnp.where(on_left, -F32(self.max_steer), F32(self.max_steer))
         return jnp.where(any_ahead, away, F32(0))
 
+    def backup_step(self, state: CarState) -> CarState:
+        """`step(state, backup(state))` for the shield's rollouts, the same state bit for bit.
+
+        The backup's actions are finite and within the action limits, so `step`'s sanitising
+        and clipping leave them as they are; this skips them (two of the dozen kernels of a
+        rollout step at N = 4). With a disturbance it is `step` itself.
+        """
+        actions = self.backup(state)
+        if self.disturbance > 0:
+            return self.step(state, actions)
+        agents = self._integrate(state.agents, actions[:, 0], actions[:, 1])
+        valid = jnp.zeros(self.n_agents, bool)
+        return eqx.tree_at(
+            lambda s: (s.agents, s.t, s.invalid_action), state, (agents, state.t + 1, valid)
+        )
+
     def recovers_within(self, state: CarState, steps: Array) -> Array:
         """bool[N]: the backup is sure to stop car i safely within `steps` steps from `state`.
 
@@ -634,8 +650,9 @@ class CarWorld:
         qx, qy = pairwise(p, objects)
         slack = F32(1e-3) * (1 + size[:n, None] + size[None])
         gap = reach[:, None] + reaches[None] + clear[None] + slack
-        apart = qx * qx + qy * qy >= gap * gap
-        return jnp.all(apart | ~mask, axis=1) & (stop_steps <= steps)
+        apart = (qx * qx + qy * qy >= gap * gap) & jnp.isfinite(gap)  # inf, NaN: not sure
+        finite = jnp.isfinite(state.headings) & (stop_steps <= steps)
+        return jnp.all(apart | ~mask, axis=1) & finite
 
     def _stopping_bounds(self, speeds: Array) -> tuple[Array, Array]:
         """Upper bounds (N,) on the path length and on the steps to rest under the backup.
@@ -738,8 +755,34 @@ class CarWorld:
             rel1 = pairwise(p1, jnp.concatenate([p1, z]))
             ok = ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
         if self.disturbance > 0 and self.backup_policy == "swerve":
-            ok = ok & (self._swerve_determined(state) | (state.speeds == 0))
+            sure = self._swerve_determined(state) | self._clear_whatever_it_steers(state)
+            ok = ok & (sure | (state.speeds == 0))
         return ok
+
+    def _clear_whatever_it_steers(self, state: CarState) -> Array:
+        """bool[N]: car i cannot touch anything before it stops, however any car steers.
+
+        Every later true position of car j lies in the disc around its (x, y) of radius
+        slip_j + (1 + D) R_j, R_j the `_stopping_bounds` reach of its speed (its remaining path
+        under the backup, whatever the steering; the slips on that path add at most D R_j).
+        Car i is clear when its disc is farther than the clearance from every other car's disc
+        and every obstacle, by 1 mm per metre of the coordinates and radii involved (float32
+        rounding). The discs of a later state lie within these, so the rule holds on from
+        here: where it holds, the swerve's steering need not be determined.
+        """
+        _, mask = self._clearances()
+        n, m = self.n_agents, self.n_obstacles
+        p = state.positions
+        reach, _ = self._stopping_bounds(state.speeds)
+        radius = reach * F32(1 + self.disturbance) + state.slip
+        objects = jnp.concatenate([p, state.obstacles])
+        radii = jnp.concatenate([radius, jnp.zeros(m, F32)])
+        size = jnp.sum(jnp.abs(objects), axis=1) + radii
+        qx, qy = pairwise(p, objects)
+        slack = F32(1e-3) * (1 + size[:n, None] + size[None])
+        gap = radius[:, None] + radii[None] + self._clear_lengths()[None] + slack
+        apart = qx * qx + qy * qy >= gap * gap
+        return jnp.all(apart | ~mask, axis=1)
 
     def _swerve_determined(self, state: CarState) -> Array:
         """bool[N]: the swerve steers car i alike for every position within the slips.
