@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint format bench clean
+.PHONY: install demo test test-fast lint format bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +22,20 @@ lint: install
 	$(BIN)/ruff format --check src tests benchmarks examples
 	$(BIN)/mypy
 
+# Tests run in $(TEST_WORKERS) pytest-xdist processes that share one JAX compilation cache
+# (tests/conftest.py), kept in .pytest_cache between runs: a fresh clone compiles every
+# program once, a second run reuses them. `make test TEST_CACHE=` compiles afresh.
+TEST_WORKERS ?= 2
+TEST_CACHE ?= $(CURDIR)/.pytest_cache/jax-compilation
+PYTEST := MAMPS_TEST_JAX_CACHE=$(TEST_CACHE) $(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadgroup
+
+# Every test, the slow ones included (CI runs this).
 test: lint
-	$(BIN)/pytest -q
+	$(PYTEST)
+
+# The edit-test loop: every module's core behaviour, without the tests marked slow.
+test-fast: install
+	$(PYTEST) -m "not slow"
 
 format: install
 	$(BIN)/ruff format src tests benchmarks examples

@@ -262,6 +262,7 @@ def test_the_demo_replaces_only_its_own_folder(tmp_path, monkeypatch):
     assert forced == [False, True]
 
 
+@pytest.mark.slow
 def test_a_checkpoint_keeps_its_world_but_its_safety_flags(capsys, tmp_path, policy_file):
     report = tmp_path / "rows.json"
     args = [*EVALUATE, "--policy", str(policy_file), "--methods", "none", "--json", str(report)]

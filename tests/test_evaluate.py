@@ -218,6 +218,7 @@ def adversarial_runs():
     return world, evaluate_setting(world, "adversarial", ["none", "mamps"], 16, 0, latency=False)
 
 
+@pytest.mark.xdist_group("adversarial_runs")
 def test_adversarial_collides_unshielded_but_not_under_mamps(adversarial_runs):
     _, (summary, _, _) = adversarial_runs
     by = {r["method"]: r for r in summary}
@@ -227,12 +228,14 @@ def test_adversarial_collides_unshielded_but_not_under_mamps(adversarial_runs):
     assert by["mamps"]["backup_fraction"] > 0
 
 
+@pytest.mark.xdist_group("adversarial_runs")
 def test_paired_episodes_share_start_states(adversarial_runs):
     _, (_, _, runs) = adversarial_runs
     np.testing.assert_array_equal(runs["none"].start.agents, runs["mamps"].start.agents)
     np.testing.assert_array_equal(runs["none"].start.goals, runs["mamps"].start.goals)
 
 
+@pytest.mark.slow
 def test_trajectory_file_replays_through_world_step(tmp_path):
     path = tmp_path / "traj.npz"
     evaluate_command(
@@ -283,6 +286,7 @@ def test_trajectory_file_replays_through_world_step(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_evaluate_json_schema_and_refusal(tmp_path):
     out = tmp_path / "out.json"
     command = EvaluateCommand(
@@ -322,7 +326,7 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
         evaluate_command(command)
 
 
-@pytest.mark.parametrize("backup", ["brake", "swerve"])
+@pytest.mark.parametrize("backup", ["brake", pytest.param("swerve", marks=pytest.mark.slow)])
 def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backup):
     from mamps.cli import main
 
@@ -396,6 +400,7 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
         reproduce_command(ReproduceCommand(episodes=2, out=out))
 
 
+@pytest.mark.slow
 def test_unshielded_episodes_without_checks_match_method_none_and_trainer_outcomes() -> None:
     # shield=None (the trainer's held-out evaluation) runs the same episodes as method "none",
     # without spending a check; the trainer's outcomes are these episodes' per-agent results.

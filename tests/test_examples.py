@@ -49,6 +49,7 @@ def test_custom_system_backup_stops_within_its_horizon() -> None:
     assert bool(jnp.all(step(states) == states))
 
 
+@pytest.mark.slow
 def test_check_system_catches_a_backup_that_rounds_short_of_rest() -> None:
     # With dt = 0.05 (not a power of two) braking ends a float32 ulp or so away from v = 0,
     # so some agents need more steps than recovery_horizon to stop: check_system says so.

@@ -232,8 +232,14 @@ def test_paper_preset_has_appendix_values():
     assert (three.hidden_layers, four.hidden_layers, three.hidden_width) == (8, 10, 128)
 
 
+TINY_RUN = "tiny_run"
+"""The xdist_group of the tests that share `tiny_run` and its compiled trainer iteration."""
+
+
+@pytest.mark.xdist_group(TINY_RUN)
 def test_non_finite_weights_are_flagged():
-    world, cfg = tiny_world(1, 0), TrainConfig(**TINY)
+    # tiny_run's world and config: the same iteration program, compiled once for both
+    world, cfg = tiny_world(2, 1), TrainConfig(**TINY)
     state = init_state(world, cfg)
     bad = eqx.tree_at(
         lambda s: s.nets.critics.layers[0].bias,
@@ -255,6 +261,7 @@ def tiny_run(tmp_path_factory) -> tuple[Path, CarWorld, TrainConfig]:
     return out, world, cfg
 
 
+@pytest.mark.xdist_group(TINY_RUN)
 def test_policy_checkpoint_round_trip_is_bit_identical(tiny_run):
     out, world, cfg = tiny_run
     state = load_train_state(out / "checkpoint.eqx", world, cfg)
@@ -267,6 +274,7 @@ def test_policy_checkpoint_round_trip_is_bit_identical(tiny_run):
         np.testing.assert_array_equal(np.asarray(direct(o)), np.asarray(loaded(o)))
 
 
+@pytest.mark.xdist_group(TINY_RUN)
 def test_train_checkpoint_round_trip(tiny_run, tmp_path):
     out, world, cfg = tiny_run
     state = load_train_state(out / "checkpoint.eqx", world, cfg)
@@ -294,6 +302,7 @@ def _rewrite_header(src: Path, dst: Path, **changes) -> Path:
     return dst
 
 
+@pytest.mark.xdist_group(TINY_RUN)
 def test_checkpoint_for_another_setting_is_refused(tiny_run):
     out, _, cfg = tiny_run
     with pytest.raises(ValueError, match=r"policy.eqx.*different setting.*n_obstacles"):
@@ -304,6 +313,7 @@ def test_checkpoint_for_another_setting_is_refused(tiny_run):
         )
 
 
+@pytest.mark.xdist_group(TINY_RUN)
 def test_corrupted_checkpoint_is_refused(tiny_run, tmp_path):
     out = tiny_run[0]
     raw = bytearray((out / "policy.eqx").read_bytes())
@@ -324,6 +334,7 @@ def test_corrupted_checkpoint_is_refused(tiny_run, tmp_path):
         load_policy_file(tmp_path / "missing.eqx")
 
 
+@pytest.mark.xdist_group(TINY_RUN)
 def test_unknown_version_is_refused(tiny_run, tmp_path):
     out = tiny_run[0]
     bad = _rewrite_header(out / "policy.eqx", tmp_path / "v99.eqx", version=99)
@@ -417,6 +428,7 @@ def test_cli_train_resume_and_refusal(tmp_path, capsys):
     assert "--steps 0 is invalid" in _refused(capsys, [*args, "--steps", "0", "--force"])
 
 
+@pytest.mark.slow
 def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--agents", "1", "--obstacles", "0", "--out", str(out), "--no-progress"]

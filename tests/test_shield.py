@@ -27,6 +27,17 @@ REFERENCE_BACKUP = "brake"
 PARITY_STATES = 1000
 SWERVE_PARITY_STATES = 300
 OBSTACLES = 3
+SLOW = pytest.mark.slow
+
+
+def modes_and_backups(fast: tuple[str, str] = ("swept", "swerve")) -> list:
+    """Every (safety, backup) pair, all but `fast` marked slow (default: the default world)."""
+    return [
+        pytest.param(safety, backup, marks=() if (safety, backup) == fast else SLOW)
+        for backup in BACKUP_POLICIES
+        for safety in MODES
+    ]
+
 
 # --------------------------------------------------------------------------- random states
 
@@ -271,6 +282,7 @@ def grazing_states(seed: int, count: int) -> dict[str, np.ndarray]:
     }
 
 
+@pytest.mark.slow
 def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcription() -> None:
     states = grazing_states(seed=3, count=300)
     swept, _ = assert_parity(states, "swept")
@@ -284,7 +296,12 @@ def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcriptio
 
 @pytest.mark.parametrize(
     ("n", "safety", "backup"),
-    [(2, "sampled", "brake"), (3, "swept", "brake"), (4, "swept", "brake"), (3, "swept", "swerve")],
+    [
+        (2, "sampled", "brake"),
+        pytest.param(3, "swept", "brake", marks=SLOW),
+        pytest.param(4, "swept", "brake", marks=SLOW),
+        pytest.param(3, "swept", "swerve", marks=SLOW),
+    ],
 )
 def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(
     n: int, safety: str, backup: str
@@ -330,8 +347,7 @@ def full_length_check(world: CarWorld, state: CarState, horizon: int) -> jax.Arr
     return rec
 
 
-@pytest.mark.parametrize("backup", BACKUP_POLICIES)
-@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize(("safety", "backup"), modes_and_backups())
 def test_is_recoverable_early_exit_equals_full_length_and_reference(
     safety: str, backup: str
 ) -> None:
@@ -460,8 +476,7 @@ def test_the_same_policies_collide_without_the_shield(n: int, backup: str) -> No
 # --------------------------------------------------------------------------- Fig. 2
 
 
-@pytest.mark.parametrize("backup_policy", BACKUP_POLICIES)
-@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize(("safety", "backup_policy"), modes_and_backups(fast=("swept", "brake")))
 def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str, backup_policy: str) -> None:
     world = CarWorld(n_agents=3, n_obstacles=3, safety=safety, backup_policy=backup_policy)
     state, proposed = scenarios.fig2_state(world), scenarios.fig2_actions(world)
@@ -778,8 +793,7 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
     )
 
 
-@pytest.mark.parametrize("backup", BACKUP_POLICIES)
-@pytest.mark.parametrize("safety", MODES)
+@pytest.mark.parametrize(("safety", "backup"), modes_and_backups())
 def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds
     # at rest (every car stable, most with something ahead to swerve from), and resets
@@ -831,6 +845,7 @@ class WrongShape(Line):
         return jnp.zeros(self.n_agents)
 
 
+@pytest.mark.slow
 def test_check_system_names_each_broken_assumption() -> None:
     world = ShortHorizon(n_agents=3, n_obstacles=2, backup_policy="brake")
     with pytest.raises(ValueError, match=r"neither unsafe nor stable after 60 backup states"):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -18,27 +20,44 @@ from test_maddpg import TINY
 
 GOLDEN = {**TINY, "warmup_steps": 8}
 """test_maddpg's tiny trainer, with a warm-up that ends inside the 4 iterations."""
-GOLDEN_DIGEST = "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c"
+GOLDEN_DIGESTS = (
+    "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c",
+    "604a6accc69449b8c4ff5ce8a45b18c7a1f2cd3ea6ca39d5c3c65da1a57a2ddf",
+)
+"""The digest as the code gave it (session 4), one per CPU kind seen: XLA's CPU code for the
+networks' matmuls and reductions differs with the vector instructions it targets (the
+first on the machine it was recorded on; the second on an AMD EPYC with AVX2 and no
+AVX-512, where the same commit gives it)."""
 """SHA-256 of every array of the training state after 4 iterations of `GOLDEN`, computed with
 the trainer before shielded training existed (commit 2604eab)."""
 
 
 def _digest(state) -> str:
+    """SHA-256 of every array of the training state, the worlds' slips left out.
+
+    `CarState.slip` (robust MAMPS) came after the golden digest; in an undisturbed world it
+    is all zero, checked here, so the digest still tests everything that was there.
+    """
     h = hashlib.sha256()
-    for leaf in jax.tree.leaves(eqx.filter(state, eqx.is_array)):
+    arrays = eqx.filter(state, eqx.is_array)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(arrays):
+        if getattr(path[-1], "name", None) == "slip":
+            assert not np.any(np.asarray(leaf)), path
+            continue
         if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
             leaf = jax.random.key_data(leaf)
         h.update(np.asarray(leaf).tobytes())
     return h.hexdigest()
 
 
+@pytest.mark.slow
 def test_unshielded_training_is_bit_for_bit_what_it_was():
     world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=5)
     cfg = TrainConfig(**GOLDEN)
     state, iteration = init_state(world, cfg), make_iteration(world, cfg)
     for _ in range(4):
         state, _ = iteration(state)
-    assert _digest(state) == GOLDEN_DIGEST
+    assert _digest(state) in GOLDEN_DIGESTS
 
 
 # --------------------------------------------------------------------------- the buffer
@@ -88,24 +107,31 @@ def _swept_safe(world: CarWorld, data) -> np.ndarray:
     return np.asarray(jax.vmap(judge.safe_step)(before, after))
 
 
+BUFFERS = "buffers"
+"""The xdist_group of the tests that share `buffers` (each buffer is one trainer compile)."""
+
+
 @pytest.fixture(scope="module")
-def buffers(crowded) -> dict:
-    """Buffers of the same exploration: executed (both backups), proposed + penalty, no shield."""
+def buffers(crowded) -> Callable[[str], object]:
+    """Buffers of the same exploration, each collected on first use: executed (under either
+    backup), proposed + penalty, no shield."""
     brake = dataclasses.replace(crowded, backup_policy="brake")
-    return {
-        "swerve": _collected(crowded, shield="mamps"),
-        "brake": _collected(brake, shield="mamps"),
-        "proposed": _collected(
+    collect = {
+        "swerve": lambda: _collected(crowded, shield="mamps"),
+        "brake": lambda: _collected(brake, shield="mamps"),
+        "proposed": lambda: _collected(
             crowded, shield="mamps", learn_from="proposed", intervention_weight=0.5
         ),
-        "none": _collected(crowded),
+        "none": lambda: _collected(crowded),
     }
+    return functools.cache(lambda kind: collect[kind]())
 
 
-@pytest.mark.parametrize("backup", ["brake", "swerve"])
+@pytest.mark.xdist_group(BUFFERS)
+@pytest.mark.parametrize("backup", [pytest.param("brake", marks=pytest.mark.slow), "swerve"])
 def test_shielded_collection_executes_only_safe_shielded_actions(crowded, buffers, backup):
     world = dataclasses.replace(crowded, backup_policy=backup)
-    data = buffers[backup]
+    data = buffers(backup)
     assert _swept_safe(world, data).all()
     # The stored (executed) actions are what moved the world: replaying them reproduces the
     # next state.
@@ -114,13 +140,17 @@ def test_shielded_collection_executes_only_safe_shielded_actions(crowded, buffer
     np.testing.assert_allclose(np.asarray(replay.agents), np.asarray(after.agents), atol=2e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group(BUFFERS)
 def test_unshielded_collection_of_the_same_worlds_collides(crowded, buffers):
     # The property above could fail: without the shield, the same exploration is unsafe.
-    assert not _swept_safe(crowded, buffers["none"]).all()
+    assert not _swept_safe(crowded, buffers("none")).all()
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group(BUFFERS)
 def test_proposals_and_the_intervention_penalty(crowded, buffers):
-    executed, proposed = buffers["swerve"], buffers["proposed"]
+    executed, proposed = buffers("swerve"), buffers("proposed")
     np.testing.assert_array_equal(proposed.obs, executed.obs)  # the same worlds were visited
     replaced = np.any(proposed.actions != executed.actions, axis=-1)
     assert replaced.any() and not replaced.all()
@@ -158,6 +188,7 @@ def shielded_run(tmp_path_factory):
     return out, world, cfg
 
 
+@pytest.mark.slow
 def test_a_shielded_run_records_its_shield_and_evaluates_under_it(shielded_run, tmp_path):
     import csv
     import json
@@ -186,7 +217,9 @@ def test_a_shielded_run_records_its_shield_and_evaluates_under_it(shielded_run, 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 
 
-@pytest.mark.parametrize(("n", "m"), SETTINGS)
+@pytest.mark.parametrize(
+    ("n", "m"), [SETTINGS[0], *(pytest.param(*s, marks=pytest.mark.slow) for s in SETTINGS[1:])]
+)
 def test_shipped_shield_trained_policies_load_and_record_their_training(n, m):
     import mamps
     from mamps.maddpg import checkpoint as ckpt
@@ -204,6 +237,7 @@ def test_shipped_shield_trained_policies_load_and_record_their_training(n, m):
     assert a.shape == (n, 2) and np.all(np.isfinite(a)) and not np.array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_maddpg_shielded_on_the_command_line(tmp_path):
     import json
 

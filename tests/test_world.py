@@ -228,6 +228,7 @@ def check_reset_batch(world: CarWorld, states: CarState, own_check: bool = True)
     )
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None)
 @given(
     n_agents=st.integers(1, 12),
@@ -245,6 +246,7 @@ def test_reset_never_unsafe(n_agents: int, n_obstacles: int, slack: float, seed:
     check_reset_batch(world, states, own_check=False)  # numpy only: one compile per example
 
 
+@pytest.mark.slow
 def test_reset_at_scale_64_agents_16_obstacles() -> None:
     world = CarWorld(n_agents=64, n_obstacles=16, arena_half_width=min_half_width(64, 16))
     states = batch_reset(world)(jax.random.split(jax.random.key(3), 16))
@@ -368,6 +370,7 @@ def test_fast_sincos_is_float32_accurate() -> None:
     assert np.max(np.abs(c - np.cos(x.astype(np.float64)))) <= 8e-8
 
 
+@pytest.mark.slow
 def test_step_values_do_not_depend_on_batching() -> None:
     # The step branches on whole batches (polynomial sin/cos only when every heading is
     # within SINCOS_LIMIT); its values must not: unbatched, small and large vmaps, nested
@@ -410,6 +413,7 @@ def test_step_values_do_not_depend_on_batching() -> None:
     np.testing.assert_allclose(got[..., 3], want[..., 3], rtol=1e-6, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_step_gradients_are_those_of_the_equations() -> None:
     # Autodiff through the dispatched step (unbatched and vmapped) gives the gradient of the
     # plain formula with jnp.sin and jnp.cos.
@@ -767,7 +771,7 @@ def test_swept_sees_agents_tunnel_through_each_other() -> None:
     np.testing.assert_array_equal(swept.safe_step(state, nxt), [False, False, True])
 
 
-@pytest.mark.parametrize("safety", ["swept", "sampled"])
+@pytest.mark.parametrize("safety", ["swept", pytest.param("sampled", marks=pytest.mark.slow)])
 def test_step_checks_equal_safe_step_and_stable(safety: str) -> None:
     # The fused rollout check the shield uses, against the two protocol calls, on transitions
     # that end within a few ulps of the clearance (where a mismatch would show).

@@ -145,8 +145,8 @@ POLICY_FREE_FIELDS = (
     "disturbance",
 )
 """World fields that a policy never reads (its observations do not depend on them): the
-shield's backup and its parameters, the safety check and its margin, how the shield computes its checks, and
-the disturbance bound.
+shield's backup and its parameters, the safety check and its margin, how the shield computes
+its checks, and the disturbance bound.
 A policy may be evaluated in a world that differs in them; a resumed training run may not."""
 
 

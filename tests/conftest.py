@@ -1,0 +1,62 @@
+"""Session setup: one JAX compilation cache for the whole run, and the hypothesis profiles.
+
+Most of the suite's time is XLA compilation, and many tests build the same program (the
+same world, policy and shield in an episode, a trainer iteration, a decision batch) as
+separate Python closures, which JAX's in-memory cache cannot tell apart. The persistent
+cache is keyed on the compiled program itself, so each distinct program compiles once per
+run, across tests, modules and pytest-xdist workers.
+
+The cache lives in `MAMPS_TEST_JAX_CACHE` when that is set (the Makefile points it into
+.pytest_cache, so a second `make test` reuses the first one's programs), else in a fresh
+temporary folder for this run. JAX keys every entry on the program itself, its compile
+options, the XLA flags and the jax/jaxlib versions, so a kept cache serves only programs
+identical to the ones it would compile.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+
+import jax
+from hypothesis import settings
+
+CACHE_ENV = "MAMPS_TEST_JAX_CACHE"
+KEPT_CACHE_BYTES = 2 * 2**30
+"""A kept cache larger than this is emptied when a run starts (JAX's own bound,
+`jax_compilation_cache_max_size`, needs the `filelock` package)."""
+_OWNED: list[str] = []  # a temporary cache this process made (and removes at the end)
+
+
+def _cache_dir() -> str:
+    path = os.environ.get(CACHE_ENV, "")
+    if not path:
+        path = tempfile.mkdtemp(prefix="mamps-jax-cache-")
+        _OWNED.append(path)
+        os.environ[CACHE_ENV] = path  # pytest-xdist workers start after this and inherit it
+    elif _size(path) > KEPT_CACHE_BYTES:  # a kept cache that grew past its bound starts again
+        shutil.rmtree(path, ignore_errors=True)
+    os.makedirs(path, exist_ok=True)
+    return os.path.abspath(path)  # JAX opens it at the first compile, wherever the cwd is then
+
+
+def _size(path: str) -> int:
+    if not os.path.isdir(path):
+        return 0
+    return sum(entry.stat().st_size for entry in os.scandir(path) if entry.is_file())
+
+
+jax.config.update("jax_compilation_cache_dir", _cache_dir())
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every program
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # of any size
+
+# Hypothesis: no deadline (an example's first call compiles, a later one may not), and the
+# example counts the tests set themselves.
+settings.register_profile("mamps", deadline=None)
+settings.load_profile("mamps")
+
+
+def pytest_unconfigure(config: object) -> None:
+    for path in _OWNED:
+        shutil.rmtree(path, ignore_errors=True)
