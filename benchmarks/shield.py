@@ -20,6 +20,11 @@ verbatim (the full-throttle policy, 300 steps per episode, eager `world.step`) a
 `shield(state, proposed)` call, then times the benchmark's own states; a second child does
 the same with `MAMPS_ASYNC_DISPATCH=1`, JAX's default dispatch.
 
+The shield's fast paths (`CarWorld.backup_step`, the fused backup step, and
+`CarWorld.recovers_within`, the early decision; docs/shield.md) are compared with the same
+world without them (`Plain`: the same decisions, checked here too) on the N=4 states, in this
+process and in the README child.
+
 Targets: median <= 50 us at N=4, M=4 (batch 1) on both paths (issues 3 and 13) and >= 100x
 the NumPy version; <= 2 ms per decision at N=64.
 """
@@ -49,6 +54,18 @@ import reference_shield as ref  # noqa: E402  (the tests' literal transcription)
 
 WARMUP_STEPS = 20
 """Episode steps before the first sampled state."""
+
+
+class Plain(CarWorld):
+    """The car world without the shield's optional fast paths: the generic rollout step
+    `step(state, backup(state))` and no early decision (the reference for their speed-up)."""
+
+    backup_step = None
+    recovers_within = None
+
+
+def plain(world: CarWorld) -> Plain:
+    return Plain(**{f.name: getattr(world, f.name) for f in dataclasses.fields(world)})
 
 
 def wander(world: CarWorld, state: CarState, key: jax.Array) -> jax.Array:
@@ -132,6 +149,48 @@ def check_parity(world: CarWorld, states: CarState, proposed: jax.Array) -> int:
     return len(want)
 
 
+def interleaved_latency(
+    shields: dict[str, Shield], states: CarState, proposed: jax.Array, calls: int
+) -> dict[str, tuple[float, float]]:
+    """Per shield, the median wall time and median calling-thread CPU time (us) of a batch-1
+    decision, the shields taking turns call by call on the same states (so a change in the
+    machine's load falls on all alike; the CPU time leaves out time spent descheduled)."""
+    decide = {name: jax.jit(s) for name, s in shields.items()}
+    count = proposed.shape[0]
+    samples = [
+        jax.block_until_ready(jax.tree.map(lambda a, i=i: jnp.asarray(a[i]), (states, proposed)))
+        for i in range(count)
+    ]
+    for f in decide.values():
+        for sample in samples[:50]:
+            jax.block_until_ready(f(*sample))
+    wall: dict[str, list[float]] = {name: [] for name in decide}
+    cpu: dict[str, list[float]] = {name: [] for name in decide}
+    for k in range(calls):
+        sample = samples[k % count]
+        for name, f in decide.items():
+            w0, c0 = time.perf_counter(), time.thread_time()
+            jax.block_until_ready(f(*sample))
+            cpu[name].append(time.thread_time() - c0)
+            wall[name].append(time.perf_counter() - w0)
+    return {
+        name: (float(np.median(wall[name]) * 1e6), float(np.median(cpu[name]) * 1e6))
+        for name in decide
+    }
+
+
+def check_parity_with(
+    reference: CarWorld, world: CarWorld, states: CarState, proposed: jax.Array
+) -> int:
+    """MAMPS decides the same (actions and info) for `world` and `reference` on every state."""
+    got, want = (
+        jax.jit(jax.vmap(Shield(w, "mamps")))(states, proposed) for w in (world, reference)
+    )
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    return len(proposed)
+
+
 @dataclasses.dataclass
 class Table:
     rows: list[tuple[str, str, str, str]] = dataclasses.field(default_factory=list)
@@ -173,6 +232,23 @@ def readme_loop(episodes: int) -> np.ndarray:
     return np.asarray(times[1:]) * 1e6  # the first call compiles
 
 
+def readme_loop_states(world: CarWorld, episodes: int) -> tuple[CarState, jax.Array]:
+    """The states and proposals the README loop meets (keys 0, 1, ...), as one batch."""
+    shield = Shield(world, "mamps")
+    proposed = jnp.tile(jnp.array([1.0, 0.3]), (world.n_agents, 1))
+
+    def run(key: jax.Array) -> CarState:
+        def body(state: CarState, _: None) -> tuple[CarState, CarState]:
+            actions, _ = shield(state, proposed)
+            return world.step(state, actions), state
+
+        return jax.lax.scan(body, world.reset(key), None, length=300)[1]
+
+    keys = jnp.stack([jax.random.key(e) for e in range(episodes)])
+    states = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), jax.jit(jax.vmap(run))(keys))
+    return states, jnp.broadcast_to(proposed, (len(states.t), *proposed.shape))
+
+
 def readme_child(calls: int, async_dispatch: bool) -> dict[str, dict[str, float]]:
     """The README path in a fresh interpreter: only `import mamps`'s settings."""
     env = {k: v for k, v in os.environ.items() if k != "MAMPS_ASYNC_DISPATCH"}
@@ -192,11 +268,20 @@ def run_readme_child(calls: int) -> None:
     """Child process: the README loop and the benchmark states, as JSON on stdout."""
     us = readme_loop(episodes=3)
     world4 = CarWorld(n_agents=4, n_obstacles=4)
+    readme_states, readme_proposed = readme_loop_states(world4, episodes=3)
+    replayed = interleaved_latency(
+        {"fast": Shield(world4, "mamps"), "plain": Shield(plain(world4), "mamps")},
+        readme_states,
+        readme_proposed,
+        calls,
+    )
+    fast_med, slow_med = replayed["fast"][0], replayed["plain"][0]
     states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
     med, p99 = decision_latency(Shield(world4, "mamps"), states4, proposed4, calls)
     result = {
         "async": bool(jax.config.values["jax_cpu_enable_async_dispatch"]),
         "readme": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))},
+        "readme_replayed": {"fast": fast_med, "plain": slow_med},
         "states": {"median": med, "p99": p99},
     }
     print(json.dumps(result))
@@ -241,6 +326,24 @@ def main() -> None:
                   "target <= 50 us" if not async_dispatch else "")  # fmt: skip
         table.add(f"these states, fresh interpreter, {how} (us)",
                   f"{child['states']['median']:.1f} / {child['states']['p99']:.1f}")  # fmt: skip
+        fast, slow = child["readme_replayed"]["fast"], child["readme_replayed"]["plain"]
+        note = f"without the fast paths {slow:.1f} ({slow / fast:.2f}x)"
+        table.add(f"README loop's states replayed, fresh interpreter, {how} (us)",
+                  f"{fast:.1f}", "", note)  # fmt: skip
+    plain4 = plain(world4)
+    same = check_parity_with(plain4, world4, states4, proposed4)
+    pair = interleaved_latency(
+        {"fast": Shield(world4, "mamps"), "plain": Shield(plain4, "mamps")},
+        states4,
+        proposed4,
+        args.calls,
+    )
+    (f_wall, f_cpu), (p_wall, p_cpu) = pair["fast"], pair["plain"]
+    table.add("mamps N=4 M=4, fast paths / without, interleaved: wall median (us)",
+              f"{f_wall:.1f} / {p_wall:.1f}", "", f"{p_wall / f_wall:.2f}x; "
+              f"{same} decisions identical")  # fmt: skip
+    table.add("the same, CPU time of the calling thread, median (us)",
+              f"{f_cpu:.1f} / {p_cpu:.1f}", "", f"{p_cpu / f_cpu:.2f}x")  # fmt: skip
     for method in ("naive", "none"):
         m_med, m_p99 = decision_latency(Shield(world4, method), states4, proposed4, args.calls)
         table.add(f"{method} N=4 M=4, batch 1 (us)", f"{m_med:.1f} / {m_p99:.1f}")

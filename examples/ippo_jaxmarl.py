@@ -15,20 +15,26 @@ Pr(goal) (agent-episodes that reached their goal) and Pr(safe) (agent-episodes n
 `CarWorld.safe_step` over every step), and the shield's intervention rate.
 
 Run: `.venv/bin/python examples/ippo_jaxmarl.py` (3A3O, MAMPS, 500k env steps; see
-docs/interop.md for the time and results); `--help` lists the options.
+docs/interop.md for the time and results); `--help` lists the options. With `--checkpoint
+FOLDER` the training state is saved every `--save-every` updates; a killed run continues with
+the same command plus `--resume`, to the same result as an uninterrupted run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import tyro
 from jax import Array
@@ -82,6 +88,16 @@ class Config:
     """Episodes of the final evaluation (each for both shielded and unshielded)."""
     log_every: int = 20
     """Updates between progress lines."""
+    checkpoint: str | None = None
+    """Folder to save the training state in every `save_every` updates and at the end
+    (`runner.npz`, and `progress.json` with the config and the updates done); none: no saving."""
+    save_every: int = 20
+    """Updates between two saves of the training state (with `checkpoint`)."""
+    resume: bool = False
+    """Continue from the state saved in `checkpoint` (the same config is required); the
+    result equals an uninterrupted run's."""
+    stop_after: int | None = None
+    """Stop after this many updates of this run (saved first; continue with --resume)."""
 
     @property
     def num_updates(self) -> int:
@@ -335,6 +351,57 @@ def evaluate(cfg: Config, net: ActorCritic, shield: str | None, key: Array) -> d
     }
 
 
+# --------------------------------------------------------------------------- checkpoints
+
+RUN_ONLY = ("log_every", "checkpoint", "save_every", "resume", "stop_after", "eval_episodes")
+"""Config fields a resumed run may change: they do not change the training."""
+
+
+def save_runner(folder: Path, runner: Runner, cfg: Config, updates: int) -> None:
+    """The training state after `updates` updates, written so that a kill never leaves half."""
+    folder.mkdir(parents=True, exist_ok=True)
+    leaves = jax.tree.leaves(runner)
+    arrays = {
+        f"leaf_{i}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+        for i, x in enumerate(leaves)
+    }
+    tmp = folder / "runner.tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, folder / "runner.npz")
+    progress = {"updates": updates, "config": dataclasses.asdict(cfg)}
+    (folder / "progress.tmp.json").write_text(json.dumps(progress, indent=1))
+    os.replace(folder / "progress.tmp.json", folder / "progress.json")
+
+
+def load_runner(folder: Path, like: Runner, cfg: Config) -> tuple[Runner, int]:
+    """(runner, updates done) saved by `save_runner`; refuses another config's checkpoint."""
+    path = folder / "progress.json"
+    if not path.exists():
+        raise ValueError(f"--resume: no checkpoint in {folder} (no progress.json); run without it.")
+    progress = json.loads(path.read_text())
+    mine, theirs = dataclasses.asdict(cfg), progress["config"]
+    differ = [k for k in mine if k not in RUN_ONLY and mine[k] != theirs.get(k)]
+    if differ:
+        raise ValueError(
+            f"--resume: the checkpoint in {folder} was trained with other settings "
+            f"({', '.join(f'{k}={theirs.get(k)!r}, not {mine[k]!r}' for k in differ)}); "
+            "resume with the same settings or use another --checkpoint folder."
+        )
+    leaves, tree = jax.tree.flatten(like)
+    with np.load(folder / "runner.npz") as saved:
+        restored = [
+            jax.random.wrap_key_data(jnp.asarray(saved[f"leaf_{i}"]))
+            if _is_key(x)
+            else jnp.asarray(saved[f"leaf_{i}"], x.dtype)
+            for i, x in enumerate(leaves)
+        ]
+    return jax.tree.unflatten(tree, restored), int(progress["updates"])
+
+
+def _is_key(x: Any) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     """Train, evaluate under the training shield and without one, print and return results."""
     cfg = tyro.cli(Config, args=argv)
@@ -348,9 +415,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     key_train, key_eval = jax.random.split(jax.random.key(cfg.seed))
     update = eqx.filter_jit(update)
     runner = eqx.filter_jit(init)(key_train)
+    folder = None if cfg.checkpoint is None else Path(cfg.checkpoint)
+    done = 0
+    if cfg.resume:
+        if folder is None:
+            raise ValueError("--resume needs --checkpoint FOLDER (where the state was saved).")
+        runner, done = load_runner(folder, runner, cfg)
+        print(f"resumed from {folder} after update {done}")
+    last = (
+        cfg.num_updates if cfg.stop_after is None else min(cfg.num_updates, done + cfg.stop_after)
+    )
     start = time.perf_counter()
-    for i in range(1, cfg.num_updates + 1):
+    for i in range(done + 1, last + 1):
         runner, metrics = update(runner)
+        if folder is not None and (i % cfg.save_every == 0 or i == last):
+            save_runner(folder, runner, cfg, i)
         if i % cfg.log_every == 0 or i == cfg.num_updates:
             m = {k: float(v) for k, v in metrics.items()}
             steps = i * cfg.num_envs * cfg.num_steps
@@ -361,6 +440,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
                 flush=True,
             )
     train_s = time.perf_counter() - start
+    if last < cfg.num_updates:
+        print(f"stopped after update {last} of {cfg.num_updates}; continue with --resume")
+        return {"train_seconds": train_s, "updates": float(last)}
     trained_shield = None if cfg.shield == "none" else cfg.shield
     results = {"train_seconds": train_s}
     for label, shield in (("shielded", trained_shield), ("unshielded", None)):

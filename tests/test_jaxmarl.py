@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -239,3 +240,37 @@ def test_ippo_example_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     results = example.main(args)
     assert 0.0 <= results["pr_goal"] <= 1.0 and 0.0 <= results["pr_safe"] <= 1.0
     assert "Pr(goal)" in capsys.readouterr().out
+
+
+def _ippo_example() -> Any:
+    path = Path(__file__).resolve().parent.parent / "examples" / "ippo_jaxmarl.py"
+    spec = importlib.util.spec_from_file_location("ippo_jaxmarl", path)
+    assert spec is not None and spec.loader is not None
+    example = importlib.util.module_from_spec(spec)
+    sys.modules["ippo_jaxmarl"] = example  # dataclasses look their module up
+    spec.loader.exec_module(example)
+    return example
+
+
+@pytest.mark.slow
+def test_ippo_example_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+    example = _ippo_example()
+    args = ["--agents", "2", "--obstacles", "1", "--shield", "mamps", "--num-envs", "4"]
+    args += ["--num-steps", "16", "--total-steps", "256", "--eval-episodes", "4"]
+    args += ["--episode-steps", "20", "--hidden", "8", "--save-every", "1"]
+    whole = example.main([*args, "--checkpoint", str(tmp_path / "whole")])
+    parts = tmp_path / "parts"
+    stopped = example.main([*args, "--checkpoint", str(parts), "--stop-after", "2"])
+    assert stopped["updates"] == 2
+    assert json.loads((parts / "progress.json").read_text())["updates"] == 2
+    resumed = example.main([*args, "--checkpoint", str(parts), "--resume"])
+    for key in ("pr_goal", "pr_safe", "shielded_intervention", "unshielded_pr_goal"):
+        assert resumed[key] == whole[key], key
+    with np.load(tmp_path / "whole" / "runner.npz") as a, np.load(parts / "runner.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    with pytest.raises(ValueError, match="hidden=8, not 16"):
+        example.main([*args[:-4], "--hidden", "16", "--checkpoint", str(parts), "--resume"])
+    with pytest.raises(ValueError, match="no checkpoint"):
+        example.main([*args, "--checkpoint", str(tmp_path / "empty"), "--resume"])

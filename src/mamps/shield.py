@@ -28,10 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.system import MultiAgentSystem, State, step_checks
+from mamps.system import MultiAgentSystem, State, backup_step, recovers_within, step_checks
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
 """Shield methods by name (see `Shield`)."""
+EARLY_EVERY = 8
+"""Backup steps between two early decisions (`recovers_within`) in a rollout."""
 EXACT_MAX_AGENTS = 12
 """Largest N for `exact`: it checks all 2^N configurations at once (4096 rollouts at N=12)."""
 
@@ -82,19 +84,48 @@ def _rollout(
 
 
 def _backup_rollout(
-    system: MultiAgentSystem, state: State, safe0: Array, stable0: Array, horizon: int
+    system: MultiAgentSystem,
+    state: State,
+    safe0: Array,
+    stable0: Array,
+    horizon: int,
+    early: bool = True,
 ) -> _Rollout:
-    """`_rollout`'s final loop state (agents with safe & ~recoverable were never decided)."""
+    """`_rollout`'s final loop state (agents with safe & ~recoverable were never decided).
+
+    With `early`, an agent that is safe so far and that the system's `recovers_within`
+    (where it has one) guarantees to recover within the states left is recoverable at once:
+    the loop then ends sooner with the same result.
+    """
+
+    def sure(r: _Rollout) -> Array | bool:
+        if not early:
+            return False
+        found = recovers_within(system, r.state, jnp.asarray(horizon - 1, jnp.int32) - r.t)
+        return False if found is None else r.safe & found
 
     def cond(r: _Rollout) -> Array:
         return (r.t + 1 < horizon) & jnp.any(r.safe & ~r.recoverable)
 
     def body(r: _Rollout) -> _Rollout:
-        nxt = system.step(r.state, system.backup(r.state))
+        nxt = backup_step(system, r.state)
         ok, ok_stable = step_checks(system, r.state, nxt)
         safe = r.safe & ok
         recoverable = r.recoverable | (r.safe & ok_stable)
         return _Rollout(state=nxt, safe=safe, recoverable=recoverable, t=r.t + 1)
+
+    def decide_early(r: _Rollout) -> _Rollout:
+        return eqx.tree_at(lambda x: x.recoverable, r, r.recoverable | sure(r))
+
+    def stride(r: _Rollout) -> _Rollout:
+        def inner_cond(c: tuple[_Rollout, Array]) -> Array:
+            return (c[1] < EARLY_EVERY) & cond(c[0])
+
+        def inner_body(c: tuple[_Rollout, Array]) -> tuple[_Rollout, Array]:
+            return body(c[0]), c[1] + 1
+
+        inner = jax.lax.while_loop(inner_cond, inner_body, (r, jnp.asarray(0, jnp.int32)))
+        return decide_early(inner[0])
 
     safe0 = jnp.asarray(safe0, bool)
     start = _Rollout(
@@ -103,7 +134,9 @@ def _backup_rollout(
         recoverable=safe0 & jnp.asarray(stable0, bool),
         t=jnp.asarray(0, jnp.int32),
     )
-    return jax.lax.while_loop(cond, body, start)
+    if not early or getattr(system, "recovers_within", None) is None:
+        return jax.lax.while_loop(cond, body, start)
+    return jax.lax.while_loop(cond, stride, start)
 
 
 def is_recoverable(system: MultiAgentSystem, state: State, horizon: int | None = None) -> Array:
@@ -431,6 +464,8 @@ def check_system(
     - the stable set lies in the safe set: `stable(x) <= safe(x)`;
     - a safe step ends safe: `safe_step(x, x') <= safe(x')` on the backup's step;
     - `step_checks`, if defined, equals `(safe_step, safe_step & stable(next))`;
+    - `backup_step`, if defined, equals `step(x, backup(x))` leaf for leaf, bit for bit;
+    - `recovers_within`, if defined, changes no decision of the backup rollout from x;
     - `recovery_check`, if defined, decides as the generic rollout where it says it is
       complete (checked for the all-backup configuration and for the one that keeps the
       backup's own actions as first actions);
@@ -504,7 +539,15 @@ def check_system(
         nxt = system.step(x, actions)
         ok = system.safe_step(x, nxt)
         fused_ok, fused_stable = step_checks(system, x, nxt)
-        end = _backup_rollout(system, x, safe, safe & stable, horizon)
+        end = _backup_rollout(system, x, safe, safe & stable, horizon, early=False)
+        sooner = _backup_rollout(system, x, safe, safe & stable, horizon)
+        fused = backup_step(system, x)
+        fused_differs = jnp.zeros(n, bool)
+        for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(nxt), strict=True):
+            per_agent = jnp.shape(a)[:1] == (n,)
+            differs = (a != b) & ~(jnp.isnan(a) & jnp.isnan(b)) if a.dtype.kind == "f" else a != b
+            differs = jnp.any(differs.reshape(n, -1), axis=1) if per_agent else jnp.any(differs)
+            fused_differs = fused_differs | differs
         all_stable = jnp.all(stable)
         finite = jnp.all(jnp.isfinite(actions), axis=-1)
         generic = _check(system, x, actions, actions, finite, jnp.ones(n, bool), horizon)
@@ -516,6 +559,9 @@ def check_system(
             "step_checks differs from (safe_step, safe_step & stable(next))": (fused_ok != ok)
             | (fused_stable != (ok & system.stable(nxt))),
             "non-finite backup action": ~finite,
+            "backup_step differs from step(state, backup(state))": fused_differs,
+            "the rollout with recovers_within decides otherwise than without": sooner.recoverable
+            != end.recoverable,
             "recovery_check differs from the generic rollout": jnp.any(
                 jax.vmap(fast)(configs) != generic[None], axis=0
             ),

@@ -35,6 +35,19 @@ class MultiAgentSystem(Protocol):
     where `complete` (a bool array) holds, and its generic rollout elsewhere; returning None
     means "no fast check here". The car world's broad phase (`mamps.braking`) is one;
     `check_system` compares it with the generic rollout.
+
+    Optional: `backup_step(state) -> next_state`, exactly `step(state, backup(state))`
+    computed more cheaply (every step of a backup rollout is one); the shield calls it through
+    `backup_step` below.
+
+    Optional: `recovers_within(state, steps) -> bool[N]`, an early decision for the backup
+    rollout. True for agent i only where, from `state` on, the backup keeps agent i safe on
+    every step (`safe_step`) and brings it to its stable set within `steps` more steps, so
+    that Algorithm 2, continued from `state`, must find it recoverable (False is always
+    allowed: it means "not known yet"). The shield's rollout marks an agent that is safe up
+    to `state` and passes it recoverable at once, and stops when every agent is decided, so
+    the decisions are unchanged and come sooner. `check_system` compares the rollout with and
+    without it.
     """
 
     @property
@@ -93,3 +106,24 @@ def step_checks(system: MultiAgentSystem, state: State, next_state: State) -> tu
         return ok, ok_stable
     ok = system.safe_step(state, next_state)
     return ok, ok & system.stable(next_state)
+
+
+def backup_step(system: MultiAgentSystem, state: State) -> State:
+    """`system.step(state, system.backup(state))`, by the system's `backup_step` if it has one."""
+    fused = getattr(system, "backup_step", None)
+    if fused is not None:
+        return fused(state)
+    return system.step(state, system.backup(state))
+
+
+def recovers_within(system: MultiAgentSystem, state: State, steps: Array) -> Array | None:
+    """The system's early decision `recovers_within(state, steps)` (bool[N]), or None.
+
+    None where the system defines no such method: the rollout then decides every agent by
+    simulating it to its stable set or its first unsafe step.
+    """
+    early = getattr(system, "recovers_within", None)
+    if early is None:
+        return None
+    sure: Array = early(state, steps)
+    return sure

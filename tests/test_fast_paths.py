@@ -1,0 +1,400 @@
+"""The shield's fast paths decide exactly as the plain rollout.
+
+Three speed-ups of a swerve rollout step (docs/shield.md, "Speed"): the swerve's nearest
+object by one variadic reduction (`CarWorld._swerve_steer`, N + M <= 16), the fused
+`CarWorld.backup_step` and the early decision `CarWorld.recovers_within`. Each must leave every
+decision (use_learned, recoverable, certified, iterations, actions) the same bit for bit.
+`Plain` below is the car world without them: the swerve by min-reductions (the formulation
+it had before), `step(state, backup(state))`, and no early decision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mamps import CarState, CarWorld, Shield, check_system
+from mamps.cars import F32, _sincos
+from mamps.geometry import pairwise
+from mamps.shield import _backup_rollout
+from mamps.system import step_checks
+
+
+class Plain(CarWorld):
+    """The car world with the shield's fast paths taken out (same dynamics and safety)."""
+
+    backup_step = None
+    recovers_within = None
+
+    def _swerve_steer(self, state: CarState) -> jax.Array:
+        _, mask = self._clearances()
+        p, th = state.positions, state.headings
+        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))
+        dx, dy = -qx, -qy
+        sin, cos = (a[:, None] for a in _sincos(th))
+        ahead = cos * dx + sin * dy
+        left = -sin * dx + cos * dy
+        candidate = mask & (ahead > 0)
+        dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
+        index = jnp.arange(dist_sq.shape[1], dtype=jnp.int32)[None]
+        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
+        nearest = jnp.min(jnp.where(at_min, index, dist_sq.shape[1]), axis=1, keepdims=True)
+        side = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1)
+        away = jnp.where(side > 0, -F32(self.max_steer), F32(self.max_steer))
+        return jnp.where(jnp.any(candidate, axis=1), away, F32(0))
+
+
+def plain(world: CarWorld) -> Plain:
+    return Plain(**{f.name: getattr(world, f.name) for f in dataclasses.fields(world)})
+
+
+def state_of(world: CarWorld, agents: np.ndarray, obstacles: np.ndarray) -> CarState:
+    """A state from arrays as they are (non-finite values allowed, unlike `make_state`)."""
+    n = world.n_agents
+    return CarState(
+        agents=jnp.asarray(agents, F32).reshape(n, 4),
+        goals=jnp.zeros((n, 2), F32),
+        obstacles=jnp.asarray(obstacles, F32).reshape(-1, 2),
+        t=jnp.asarray(0, jnp.int32),
+        invalid_action=jnp.zeros(n, bool),
+    )
+
+
+# ----------------------------------------------------------------------------- states
+
+
+def episode_states(
+    world: CarWorld, policy: str, episodes: int, every: int, seed: int
+) -> tuple[CarState, jax.Array]:
+    """(states, proposed) from MAMPS-shielded episodes, every `every` steps from step 10.
+
+    "readme": the README's full-throttle policy [1.0, 0.3]; "roam": acceleration uniform in
+    [-0.5, 1], steering N(0, 0.3), proposals 1.5x beyond the action box on a tenth of the cars.
+    """
+    shield = Shield(world, "mamps")
+    n = world.n_agents
+
+    def propose(state: CarState, key: jax.Array) -> jax.Array:
+        if policy == "readme":
+            return jnp.tile(jnp.array([1.0, 0.3], F32), (n, 1))
+        k1, k2, k3 = jax.random.split(key, 3)
+        accel = jax.random.uniform(k1, (n,), minval=-0.5, maxval=1.0)
+        act = jnp.stack([accel, 0.3 * jax.random.normal(k2, (n,))], axis=-1)
+        wild = jax.random.uniform(k3, (n, 1)) < 0.1
+        return jnp.where(wild, 1.5 * jnp.sign(act) * jnp.array([1.0, 0.8]), act)
+
+    def run(key: jax.Array) -> tuple[CarState, jax.Array]:
+        def body(state: CarState, k: jax.Array) -> tuple[CarState, tuple[CarState, jax.Array]]:
+            proposed = propose(state, k)
+            actions, _ = shield(state, proposed)
+            return world.step(state, actions), (state, proposed)
+
+        keys = jax.random.split(key, world.episode_steps + 1)
+        _, out = jax.lax.scan(body, world.reset(keys[0]), keys[1:])
+        return out
+
+    keys = jax.random.split(jax.random.key(seed), episodes)
+    states, proposed = jax.jit(jax.vmap(run))(keys)
+    pick = slice(10, world.episode_steps, every)
+    return jax.tree.map(lambda x: x[:, pick].reshape(-1, *x.shape[2:]), (states, proposed))
+
+
+def crowded_states(world: CarWorld, count: int, seed: int) -> tuple[CarState, jax.Array]:
+    """Resets with speeds in [0, max_speed] (a quarter at rest), any headings, wild proposals."""
+    n = world.n_agents
+    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(seed), 5)
+    states = jax.vmap(world.reset)(jax.random.split(k1, count))
+    speed = jax.random.uniform(k2, (count, n), maxval=world.max_speed)
+    speed = jnp.where(jax.random.uniform(k3, (count, n)) < 0.25, 0.0, speed)
+    heading = jax.random.uniform(k4, (count, n), minval=-np.pi, maxval=np.pi)
+    agents = states.agents.at[..., 2].set(speed).at[..., 3].set(heading)
+    states = _swap(states, agents)
+    proposed = jax.random.uniform(k5, (count, n, 2), minval=-1.5, maxval=1.5)
+    return states, proposed
+
+
+def _swap(states: CarState, agents: jax.Array) -> CarState:
+    return eqx.tree_at(lambda s: s.agents, states, agents)
+
+
+# ----------------------------------------------------------------------------- decisions
+
+
+def decisions(world: CarWorld, method: str, states: CarState, proposed: jax.Array) -> dict:
+    actions, info = jax.jit(jax.vmap(Shield(world, method)))(states, proposed)
+    return {
+        "actions": np.asarray(actions),
+        "use_learned": np.asarray(info.use_learned),
+        "recoverable": np.asarray(info.recoverable),
+        "certified": np.asarray(info.certified),
+        "iterations": np.asarray(info.iterations),
+    }
+
+
+def assert_same_decisions(world: CarWorld, method: str, states: CarState, proposed: jax.Array):
+    fast = decisions(world, method, states, proposed)
+    slow = decisions(plain(world), method, states, proposed)
+    for key in fast:
+        np.testing.assert_array_equal(fast[key], slow[key], err_msg=f"{method}: {key}")
+    return fast
+
+
+SETTINGS = [
+    ("swept", "swerve", 4, 4, ("mamps", "naive")),
+    ("sampled", "brake", 3, 3, ("mamps", "exact")),
+    pytest.param("swept", "swerve", 8, 4, ("mamps",), marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize(("safety", "backup", "n", "m", "methods"), SETTINGS)
+def test_fast_paths_decide_as_the_plain_rollout_on_mid_episode_states(
+    safety: str, backup: str, n: int, m: int, methods: tuple[str, ...]
+) -> None:
+    half = 1.0 if n <= 4 else 1.4
+    world = CarWorld(
+        n_agents=n, n_obstacles=m, arena_half_width=half, safety=safety, backup_policy=backup
+    )  # type: ignore[arg-type]
+    readme = episode_states(world, "readme", episodes=2, every=3, seed=0)
+    roam = episode_states(world, "roam", episodes=8, every=10, seed=1)
+    crowd = crowded_states(world, 300, seed=2)
+    states, proposed = jax.tree.map(lambda *x: jnp.concatenate(x), readme, roam, crowd)
+    for method in methods:
+        out = assert_same_decisions(world, method, states, proposed)
+        if method == "mamps":  # the states exercise the shield: it intervenes, and fails
+            assert 0.05 < np.mean(~out["use_learned"].all(axis=1)) < 0.95
+            assert 0.0 < np.mean(out["certified"]) < 1.0
+
+
+def test_the_early_decision_ends_rollouts_sooner_on_the_readme_loop() -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    states, proposed = episode_states(world, "readme", episodes=2, every=5, seed=0)
+
+    @jax.jit
+    @jax.vmap
+    def length(state: CarState, prop: jax.Array) -> jax.Array:
+        nxt = world.step(state, prop)
+        ok, ok_stable = step_checks(world, state, nxt)
+        fast = _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon)
+        full = _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=False)
+        assert_eq = jnp.all(fast.recoverable == full.recoverable)
+        return jnp.stack([fast.t, full.t, assert_eq.astype(jnp.int32)])
+
+    fast_t, full_t, equal = np.asarray(length(states, proposed)).T
+    assert equal.all()
+    assert (fast_t <= full_t + 7).all()  # an early decision lands on a stride of 8 steps
+    assert fast_t.mean() < 0.85 * full_t.mean()
+
+
+# ----------------------------------------------------------------------------- the swerve
+
+
+def test_the_swerve_by_one_reduction_steers_as_the_min_reductions() -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    reference = plain(world)
+    states, _ = crowded_states(world, 4000, seed=3)
+    np.testing.assert_array_equal(
+        jax.jit(jax.vmap(world.backup))(states), jax.jit(jax.vmap(reference.backup))(states)
+    )
+    # ties (two objects at exactly the same distance, one on each side), dead ahead, abeam,
+    # and non-finite positions: car 0 at the origin heading +x (sin 0 = 0, cos 0 = 1 exactly)
+    car = [0.0, 0.0, 0.5, 0.0]
+    far = [[5.0, 5.0, 0.0, 0.0], [-5.0, 5.0, 0.0, 0.0], [5.0, -5.0, 0.0, 0.0]]
+    layouts = [
+        [[0.5, 0.25], [0.5, -0.25], [3.0, 3.0], [3.0, -3.0]],  # tie: left first
+        [[0.5, -0.25], [0.5, 0.25], [3.0, 3.0], [3.0, -3.0]],  # tie: right first
+        [[0.5, 0.0], [0.6, 0.0], [3.0, 3.0], [3.0, -3.0]],  # dead ahead
+        [[0.0, 0.4], [0.0, -0.4], [-0.3, 0.0], [3.0, -3.0]],  # abeam and behind only
+        [[np.nan, 0.3], [0.5, np.nan], [np.inf, 0.0], [3.0, -3.0]],  # non-finite
+        [[3e19, 1e19], [3e19, -1e19], [3.0, 3.0], [3.0, -3.0]],  # squared distances overflow
+    ]
+    for z in layouts:
+        state = state_of(world, np.array([car, *far]), np.array(z))
+        np.testing.assert_array_equal(world.backup(state), reference.backup(state), err_msg=z)
+    assert (
+        float(world.backup(state_of(world, np.array([car, *far]), np.array(layouts[0])))[0, 1]) < 0
+    )
+
+
+def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    state = jax.tree.map(lambda x: x[0], crowded_states(world, 1, seed=4)[0])
+
+    def loss(agents: jax.Array) -> jax.Array:
+        s = _swap(state, agents)
+        return jnp.sum(world.step(s, world.backup(s)).agents)
+
+    grad = jax.grad(loss)(state.agents)
+    assert np.isfinite(np.asarray(grad)).all()
+
+
+# ----------------------------------------------------------------------------- backup_step
+
+
+@pytest.mark.parametrize("backup", ["swerve", "brake"])
+def test_backup_step_is_step_of_the_backup_bit_for_bit(backup: str) -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
+    states, _ = crowded_states(world, 2000, seed=5)
+    odd = states.agents.at[:7, 0, 3].set(jnp.array([np.nan, np.inf, 9000.0, -9000.0, 0, 1, 2]))
+    odd = odd.at[7:10, 1, 2].set(jnp.array([np.nan, 5.0, -1.0]))
+    states = _swap(states, odd)
+    fused = jax.jit(jax.vmap(world.backup_step))(states)
+    want = jax.jit(jax.vmap(lambda s: world.step(s, world.backup(s))))(states)
+    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ----------------------------------------------------------------------------- early decision
+
+
+@pytest.mark.parametrize(
+    ("backup", "fraction"), [("swerve", 0.25), ("swerve", 1.0), ("brake", 1.0)]
+)
+def test_stopping_bounds_cover_the_slowest_profile_through_step(
+    backup: str, fraction: float
+) -> None:
+    """The reach and step bounds hold for the slowest braking the backup can do, stepped by
+    the world's own `step` (float32), from speeds at and around every threshold."""
+    world = CarWorld(
+        n_agents=1, n_obstacles=0, backup_policy=backup, swerve_decel_fraction=fraction
+    )  # type: ignore[arg-type]
+    s0, d = world.swerve_slow_speed, world.max_accel * world.dt
+    edges = [world.max_speed, s0, s0 + d, s0 - d, 0.5, d, 2 * d, 1e-6, 0.0]
+    speeds = np.concatenate([np.linspace(0, world.max_speed, 601), edges]).astype(np.float32)
+    speeds = np.concatenate([speeds, np.nextafter(speeds, 10), np.nextafter(speeds, -1)])
+    speeds = np.clip(speeds, 0, world.max_speed).astype(np.float32)
+    slow = backup == "swerve"
+
+    @jax.jit
+    @jax.vmap
+    def profile(v: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        state = state_of(world, jnp.zeros((1, 4), F32).at[0, 2].set(v), jnp.zeros((0, 2), F32))
+
+        def body(c: tuple[CarState, jax.Array], _: None) -> tuple[tuple[CarState, jax.Array], None]:
+            x, steps = c
+            gentle = slow & (x.speeds <= F32(s0))
+            accel = jnp.where(gentle, -world.max_accel * fraction, -world.max_accel)
+            nxt = world.step(x, jnp.stack([accel, jnp.zeros(1, F32)], axis=-1))  # straight
+            return (nxt, steps + (x.speeds[0] > 0)), None
+
+        (end, steps), _ = jax.lax.scan(body, (state, jnp.int32(0)), None, length=400)
+        reach, stop = world._stopping_bounds(state.speeds)
+        return jnp.abs(end.agents[0, 0]), steps, reach[0], stop[0]
+
+    path, steps, reach, stop = map(np.asarray, profile(jnp.asarray(speeds)))
+    assert (path <= reach).all()
+    assert (steps <= stop).all()
+    assert (reach - path).max() < 0.12 and (stop - steps).max() < 8, (
+        (reach - path).max(),
+        (stop - steps).max(),
+    )  # close
+
+
+def two_bodies(world: CarWorld, v: float, gap: np.ndarray, angle: float) -> CarState:
+    """Car 0 at (1, 2) heading `angle` at speed v; obstacle 0 at (1, 2) + gap; the rest far."""
+    agents = np.array(
+        [[1.0, 2.0, v, angle]]
+        + [[40.0 + 5 * i, -40.0, 0.0, 0.0] for i in range(world.n_agents - 1)]
+    )
+    obstacles = np.array(
+        [np.array([1.0, 2.0]) + gap] + [[-40.0 - 5 * k, 40.0] for k in range(world.n_obstacles - 1)]
+    )
+    return state_of(world, agents, obstacles)
+
+
+@pytest.mark.parametrize("backup", ["swerve", "brake"])
+def test_early_decision_at_its_edge_is_sound_and_decides_as_the_full_rollout(backup: str) -> None:
+    """States a few float32 ulps either side of the rule's threshold distance: where the rule
+    says sure, the full rollout (no early decision) finds the car recoverable, and MAMPS
+    decides the same with and without the fast paths."""
+    world = CarWorld(n_agents=2, n_obstacles=2, backup_policy=backup)  # type: ignore[arg-type]
+    horizon = world.recovery_horizon
+    sure = jax.jit(lambda s: world.recovers_within(s, jnp.int32(horizon - 1))[0])
+    cases = []
+    for v in (0.0, 0.05, 0.3, 1.0, 1.7, 3.0):
+        for angle in (0.0, 0.7, np.pi):  # heading at the obstacle, past it, away from it
+            lo, hi = np.float32(0.0), np.float32(20.0)
+            for _ in range(60):  # bisection on the distance to the obstacle along +x
+                mid = np.float32((lo + hi) / 2)
+                if bool(sure(two_bodies(world, v, np.array([mid, 0.0]), angle))):
+                    hi = mid
+                else:
+                    lo = mid
+            edge = hi
+            for k in range(-3, 4):
+                d = edge
+                for _ in range(abs(k)):
+                    d = np.nextafter(d, np.float32(100 if k > 0 else -1))
+                cases.append(two_bodies(world, v, np.array([d, 0.0]), angle))
+    states = jax.tree.map(lambda *x: jnp.stack(x), *cases)
+    said = np.asarray(jax.vmap(sure)(states))
+    assert said.any() and not said.all()
+
+    @jax.jit
+    @jax.vmap
+    def full(state: CarState) -> jax.Array:
+        safe0 = world.safe(state)
+        end = _backup_rollout(
+            world, state, safe0, safe0 & world.stable(state), horizon, early=False
+        )
+        return end.recoverable[0]
+
+    assert np.asarray(full(states))[said].all()
+    proposed = jnp.tile(jnp.array([[1.0, 0.3]], F32), (len(cases), 2, 1))
+    assert_same_decisions(world, "mamps", states, proposed)
+
+
+def test_early_decision_respects_short_horizons() -> None:
+    """A lone car that could never stop within a short horizon is never decided early."""
+    world = CarWorld(n_agents=1, n_obstacles=1)
+    cases = [
+        two_bodies(world, v, np.array([30.0, 30.0]), 0.0) for v in (0.0, 0.2, 1.0, 2.0, 2.975, 3.0)
+    ]
+    states = jax.tree.map(lambda *x: jnp.stack(x), *cases)
+    proposed = jnp.zeros((len(cases), 1, 2), F32)
+    for horizon in (1, 60, 120, 121, 241, 242):
+        fast = jax.jit(jax.vmap(Shield(world, "mamps", horizon)))(states, proposed)[1]
+        slow = jax.jit(jax.vmap(Shield(plain(world), "mamps", horizon)))(states, proposed)[1]
+        np.testing.assert_array_equal(fast.recoverable, slow.recoverable, err_msg=str(horizon))
+        np.testing.assert_array_equal(fast.iterations, slow.iterations, err_msg=str(horizon))
+
+
+def test_early_decision_is_false_for_non_finite_states_and_disturbed_worlds() -> None:
+    world = CarWorld(n_agents=3, n_obstacles=1)
+    base = np.array([[0.0, 0.0, 0.1, 0.0], [20.0, 0.0, 0.0, 0.0], [-20.0, 0.0, 0.0, 0.0]])
+    z = np.array([[0.0, 20.0]])
+    steps = jnp.int32(100)
+    assert np.asarray(world.recovers_within(state_of(world, base, z), steps)).all()
+    for row, col, value in ((0, 2, np.nan), (0, 0, np.inf), (1, 0, np.nan), (0, 3, np.nan)):
+        agents = base.copy()
+        agents[row, col] = value
+        got = np.asarray(world.recovers_within(state_of(world, agents, z), steps))
+        assert not got[0], (row, col, value)  # car 0 itself or a neighbour is not finite
+    assert not np.asarray(
+        world.recovers_within(state_of(world, base, np.array([[np.nan, 0]])), steps)
+    ).any()
+    disturbed = CarWorld(n_agents=3, n_obstacles=1, disturbance=0.1, backup_policy="brake")
+    assert not np.asarray(disturbed.recovers_within(state_of(disturbed, base, z), steps)).any()
+
+
+@pytest.mark.parametrize("backup", ["swerve", "brake"])
+def test_check_system_compares_the_fast_paths(backup: str) -> None:
+    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
+    states, _ = crowded_states(world, 200, seed=6)
+    assert check_system(world, states)["states"] == 200
+
+    class Wrong(CarWorld):
+        def recovers_within(self, state: CarState, steps: jax.Array) -> jax.Array:
+            return jnp.ones(self.n_agents, bool)  # claims everyone
+
+        def backup_step(self, state: CarState) -> CarState:
+            return self.step(state, jnp.zeros((self.n_agents, 2)))
+
+    wrong = Wrong(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="backup_step differs") as err:
+        check_system(wrong, states)
+    assert "recovers_within decides otherwise" in str(err.value)
