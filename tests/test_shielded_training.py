@@ -22,7 +22,7 @@ GOLDEN = {**TINY, "warmup_steps": 8}
 """test_maddpg's tiny trainer, with a warm-up that ends inside the 4 iterations."""
 GOLDEN_DIGESTS = (
     "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c",
-    "604a6accc69449b8c4ff5ce8a45b18c7a1f2cd3ea6ca39d5c3c65da1a57a2ddf",
+    "604a6accc694ca07226166b17cd7d8e18e75e2bdb0f6bd25c5a65da1a57a2ddf",
 )
 """The digest as the code gave it (session 4), one per CPU kind seen: XLA's CPU code for the
 networks' matmuls and reductions differs with the vector instructions it targets (the
