@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,11 +17,11 @@ from hypothesis import strategies as st
 
 from mamps import CarState, CarWorld, Shield, ShieldInfo, braking, check_system
 from mamps.baselines import adversarial_policy, goal_policy, random_policy
-from mamps.geometry import sliding_windows, sweep_pairs
+from mamps.geometry import sweep_pairs
 
 MODES = ("swept", "sampled")
 FIELDS = ("use_learned", "recoverable", "certified", "iterations")
-STATES = {16: 400, 64: 400, 256: 200}
+STATES = {16: 500, 64: 400, 256: 100}
 """Mid-episode states compared per N (1,000 in all, per safety mode)."""
 
 
@@ -40,43 +42,54 @@ def dense(w: CarWorld) -> CarWorld:
 
 
 @functools.cache
-def crowded_states(
-    n: int, safety: str, count: int
-) -> tuple[CarState, jax.Array, dict[str, np.ndarray]]:
-    """(states, proposals, decisions): cars proposing goal-seeking, random or hostile actions
-    (1.5x beyond the action box), shielded by MAMPS with the broad phase from random
-    starts, sampled every 5 steps from step 20 on, with the broad phase's decisions."""
-    w = world(n, safety)
+def crowded_states(n: int, count: int) -> tuple[CarState, jax.Array]:
+    """(states, proposals): cars proposing goal-seeking, random or hostile actions (1.5x
+    beyond the action box), shielded by MAMPS with the broad phase (swept) from random
+    starts, sampled every 5 steps from step 20 on. Both safety modes are compared on them."""
+    w = world(n)
     shield = Shield(w)
     goal, rand, adv = goal_policy(w), random_policy(w), adversarial_policy(w)
     steps, every = 60, 5
     episodes = -(-count // ((steps - 20) // every))
 
-    def episode(key: jax.Array) -> tuple[CarState, jax.Array, ShieldInfo]:
-        def body(s: CarState, k: jax.Array) -> tuple[CarState, tuple]:
+    def episode(key: jax.Array) -> tuple[CarState, jax.Array]:
+        def body(s: CarState, k: jax.Array) -> tuple[CarState, tuple[CarState, jax.Array]]:
             k1, k2, k3 = jax.random.split(k, 3)
             which = jax.random.randint(k3, (n, 1), 0, 3)
             proposed = jnp.where(
                 which == 0, goal(s, k1), jnp.where(which == 1, rand(s, k2), adv(s, k1))
             )
             proposed = proposed * 1.5  # beyond the action box too
-            actions, info = shield(s, proposed)
-            return w.step(s, actions), (s, proposed, info, fast_path(w, s, proposed))
+            actions, _ = shield(s, proposed)
+            return w.step(s, actions), (s, proposed)
 
         keys = jax.random.split(key, steps + 1)
-        _, out = jax.lax.scan(body, w.reset(keys[0]), keys[1:])
-        return out
+        return jax.lax.scan(body, w.reset(keys[0]), keys[1:])[1]
 
     out = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(n), episodes))
-    out = jax.tree.map(lambda x: x[:, 20:steps:every].reshape(-1, *x.shape[2:])[:count], out)
-    states, proposed, info, complete = out
-    found = {f: np.asarray(getattr(info, f)) for f in FIELDS}
-    return states, proposed, found | {"complete": np.asarray(complete)}
+    return jax.tree.map(lambda x: x[:, 20:steps:every].reshape(-1, *x.shape[2:])[:count], out)
 
 
-def decisions(w: CarWorld, states: CarState, proposed: jax.Array) -> dict[str, np.ndarray]:
-    _, info = jax.jit(jax.vmap(Shield(w)))(states, proposed)
-    return {f: np.asarray(getattr(info, f)) for f in FIELDS}
+Decisions = dict[str, np.ndarray]
+
+
+@functools.cache
+def comparison(w: CarWorld) -> Callable[[CarState, jax.Array], tuple[Decisions, Decisions]]:
+    """One compiled program per world: over a batch of states, the decisions of `w` and of
+    its dense twin, and `complete` (the broad phase, not its fallback, decided)."""
+    fast, slow = Shield(w), Shield(dense(w))
+
+    def one(s: CarState, proposed: jax.Array) -> tuple[ShieldInfo, ShieldInfo, jax.Array]:
+        return fast(s, proposed)[1], slow(s, proposed)[1], fast_path(w, s, proposed)
+
+    run = jax.jit(jax.vmap(one))
+
+    def compare(states: CarState, proposed: jax.Array) -> tuple[Decisions, Decisions]:
+        a, b, done = run(states, proposed)
+        got = {f: np.asarray(getattr(a, f)) for f in FIELDS} | {"complete": np.asarray(done)}
+        return got, {f: np.asarray(getattr(b, f)) for f in FIELDS}
+
+    return compare
 
 
 def fast_path(w: CarWorld, s: CarState, proposed: jax.Array) -> jax.Array:
@@ -85,11 +98,7 @@ def fast_path(w: CarWorld, s: CarState, proposed: jax.Array) -> jax.Array:
     return braking.recovery_check(w, s, first, w.recovery_horizon)[1]
 
 
-def complete(w: CarWorld, states: CarState, proposed: jax.Array) -> np.ndarray:
-    return np.asarray(jax.jit(jax.vmap(functools.partial(fast_path, w)))(states, proposed))
-
-
-def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+def assert_same(a: Decisions, b: Decisions) -> None:
     for f in FIELDS:
         np.testing.assert_array_equal(a[f], b[f], err_msg=f)
 
@@ -97,13 +106,29 @@ def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
 @pytest.mark.parametrize("safety", MODES)
 @pytest.mark.parametrize("n", sorted(STATES))
 def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety: str) -> None:
-    w = world(n, safety)
-    states, proposed, fast = crowded_states(n, safety, STATES[n])
-    assert_same(fast, decisions(dense(w), states, proposed))
+    states, proposed = crowded_states(n, STATES[n])
+    fast, slow = comparison(world(n, safety))(states, proposed)
+    assert_same(fast, slow)
     assert fast["complete"].all()  # the broad phase, not its fallback, decided
     # the states are ones where the shield has work to do
     assert 0.05 < 1 - fast["use_learned"].mean() < 0.95
     assert (fast["iterations"] >= 2).mean() > 0.2
+
+
+@pytest.mark.parametrize("safety", MODES)
+def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety: str) -> None:
+    """NaN and infinite proposals (the shield simulates the backup for those agents and
+    reports them irrecoverable where b keeps them learned): same decisions."""
+    states, proposed = crowded_states(64, STATES[64])
+    few = jax.tree.map(lambda x: x[:48], states)
+    broken = np.array(proposed[:48])
+    rng = np.random.default_rng(1)
+    broken[rng.random(broken.shape[:2]) < 0.1] = np.nan
+    broken[rng.random(broken.shape[:2]) < 0.05, 1] = np.inf
+    fast, slow = comparison(world(64, safety))(few, jnp.asarray(broken))
+    assert_same(fast, slow)
+    assert fast["complete"].all()
+    assert not fast["use_learned"][np.isnan(broken).any(-1)].any()
 
 
 def pair_world(safety: str) -> CarWorld:
@@ -124,7 +149,8 @@ def stopping(w: CarWorld, start: CarState) -> braking.Tracks:
 @pytest.mark.parametrize("safety", MODES)
 def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
     """Cars at rest and cars braking into each other, a float32 ulp inside and outside the
-    contact distance and the broad phase's cut-off (clearance + slack): same decisions."""
+    contact distance and the broad phase's cut-off (clearance + slack), apart along x and
+    along y (across the sweep's strips): same decisions."""
     w = pair_world(safety)
     clear = w.agent_clearance
     slack = float(braking.broad_phase_slack(jnp.float32(3.0)))
@@ -133,47 +159,46 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
         for ulps in (-2, -1, 0, 1, 2):
             d = float(np.float32(gap) + ulps * np.spacing(np.float32(gap)))
             for v, head in ((0.0, 0.0), (0.5, 0.0), (0.5, math.pi), (1.0, math.pi / 2)):
-                # car 0 at the origin; car 1 at distance d along x (after braking from v, car
-                # 1 sits where its stopping point is d from car 0); car 2 and the obstacle far
-                agents = np.array([[0, 0, 0, 0], [d, 0, v, head], [-1.5, 1.5, 0, 0]], np.float32)
-                if v:  # start car 1 back so that it stops where it would have stood
-                    start = w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]])
-                    tracks = stopping(w, start)
-                    agents[1, 0] -= float(tracks.x[0, 1, -1] - tracks.x[0, 1, 0])
-                    agents[1, 1] -= float(tracks.y[0, 1, -1] - tracks.y[0, 1, 0])
-                states.append(w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]]))
-                proposals.append(np.tile([1.0, 0.3], (3, 1)).astype(np.float32))
+                for axis in (0, 1):
+                    # car 0 at the origin; car 1 at distance d along the axis (after braking
+                    # from v, car 1 sits where its stopping point is d from car 0); car 2
+                    # and the obstacle far
+                    agents = np.array(
+                        [[0, 0, 0, 0], [d, 0, v, head], [-1.5, 1.5, 0, 0]], np.float32
+                    )
+                    if axis:
+                        agents[1] = [0, d, v, head + math.pi / 2]
+                    if v:  # start car 1 back so that it stops where it would have stood
+                        start = w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]])
+                        tracks = stopping(w, start)
+                        agents[1, 0] -= float(tracks.x[0, 1, -1] - tracks.x[0, 1, 0])
+                        agents[1, 1] -= float(tracks.y[0, 1, -1] - tracks.y[0, 1, 0])
+                    states.append(w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]]))
+                    proposals.append(np.tile([1.0, 0.3], (3, 1)).astype(np.float32))
     batch = jax.tree.map(lambda *x: jnp.stack(x), *states)
-    proposed = jnp.asarray(np.stack(proposals))
-    assert_same(decisions(w, batch, proposed), decisions(dense(w), batch, proposed))
-    assert complete(w, batch, proposed).all()
+    fast, slow = comparison(w)(batch, jnp.asarray(np.stack(proposals)))
+    assert_same(fast, slow)
+    assert fast["complete"].all()
 
 
 @pytest.mark.parametrize("safety", MODES)
 def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> None:
-    base = world(64, safety)
-    states, proposed, want = crowded_states(64, safety, STATES[64])
-    tiny = dataclasses.replace(base, pair_capacity=3)
-    assert not complete(tiny, states, proposed).any()  # three slots never suffice here
-    assert_same(decisions(tiny, states, proposed), want)
+    states, proposed = crowded_states(64, STATES[64])
+    few, proposed = jax.tree.map(lambda x: x[:48], states), proposed[:48]
+    tiny = dataclasses.replace(world(64, safety), pair_capacity=3)
+    fast, slow = comparison(tiny)(few, proposed)
+    assert not fast["complete"].any()  # three slots never suffice here
+    assert_same(fast, slow)
 
 
 def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
-    """Every car fast and crowded: windows and wide rows overflow; decisions stay exact."""
+    """Every car fast and crowded: the wide rows overflow; decisions stay exact."""
     w = world(64)
-    key = jax.random.key(3)
-    starts = jax.vmap(w.reset)(jax.random.split(key, 16))
-    fast = starts.agents.at[..., 2].set(w.max_speed)
-    states = CarState(
-        agents=fast,
-        goals=starts.goals,
-        obstacles=starts.obstacles,
-        t=starts.t,
-        invalid_action=starts.invalid_action,
-    )
-    proposed = jnp.ones((16, 64, 2))
-    assert not complete(w, states, proposed).any()
-    assert_same(decisions(w, states, proposed), decisions(dense(w), states, proposed))
+    starts = jax.vmap(w.reset)(jax.random.split(jax.random.key(3), 16))
+    states = eqx.tree_at(lambda s: s.agents, starts, starts.agents.at[..., 2].set(w.max_speed))
+    fast, slow = comparison(w)(states, jnp.ones((16, 64, 2)))
+    assert not fast["complete"].any()
+    assert_same(fast, slow)
 
 
 @settings(max_examples=4, deadline=None, derandomize=True)
@@ -200,49 +225,47 @@ def shielded_safety(key: jax.Array, hostility: jax.Array) -> jax.Array:
     return jax.lax.scan(body, w.reset(key), jax.random.split(key, 40))[1]
 
 
-def test_sweep_pairs_finds_every_overlapping_pair() -> None:
-    rng = np.random.default_rng(0)
+def overlapping(lo: np.ndarray, hi: np.ndarray, gap: np.ndarray) -> set[frozenset[int]]:
+    """The candidate pairs by brute force."""
+    g = gap[:, None] + gap[None]
+    near = (
+        (lo[None, :, 0] - hi[:, None, 0] < g)
+        & (lo[:, None, 0] - hi[None, :, 0] < g)
+        & (lo[None, :, 1] - hi[:, None, 1] < g)
+        & (lo[:, None, 1] - hi[None, :, 1] < g)
+    )
+    return {frozenset((int(a), int(b))) for a, b in zip(*np.nonzero(near), strict=True) if a != b}
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def sweep(lo: jax.Array, hi: jax.Array, gap: jax.Array, window: int, wide: int, short: float):
+    return sweep_pairs(lo, hi, gap, lambda a, b: a != b, window, wide, 4000, short)
+
+
+@pytest.mark.parametrize("short", [0.0, 1.0])
+@pytest.mark.parametrize("window", [4, 16])
+def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float) -> None:
+    """Points, small and tall boxes, a crowd, spread along x and y: the exact set of pairs,
+    none twice (a short window or no short height sends boxes to the wide rows)."""
+    rng = np.random.default_rng(window)
     k = 300
     lo = rng.uniform(-3, 3, (k, 2)).astype(np.float32)
+    lo[:60] = rng.normal(0, 0.2, (60, 2))  # a crowd
     size = rng.exponential(0.05, (k, 2)).astype(np.float32)
-    size[:5] = 2.0  # a few wide boxes
+    size[rng.random(k) < 0.3] = 0  # points
+    size[:5] = 2.0  # a few tall and wide boxes
     hi = lo + size
     gap = rng.uniform(0.0, 0.1, k).astype(np.float32)
-    got = sweep_pairs(
-        jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), lambda a, b: a != b, 48, 300, 64, 4000
-    )
+    got = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 300, short)
     assert bool(got.complete)
-    pairs = {
-        frozenset((int(a), int(b)))
-        for a, b in zip(got.first[: int(got.count)], got.second[: int(got.count)], strict=True)
-    }
-    g = gap[:, None] + gap[None]
-    want = {
-        frozenset((a, b))
-        for a, b in zip(
-            *np.nonzero(
-                (lo[None, :, 0] - hi[:, None, 0] < g)
-                & (lo[:, None, 0] - hi[None, :, 0] < g)
-                & (lo[None, :, 1] - hi[:, None, 1] < g)
-                & (lo[:, None, 1] - hi[None, :, 1] < g)
-            ),
-            strict=True,
-        )
-        if a != b
-    }
-    assert pairs == want
-    small = sweep_pairs(
-        jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), lambda a, b: a != b, 16, 2, 64, 4000
-    )
-    assert not bool(small.complete)  # five wide boxes do not fit two rows
-
-
-def test_sliding_windows() -> None:
-    a = jnp.arange(7)
-    got = np.asarray(sliding_windows(a, 3))
-    for r in range(7):
-        for w in range(3):
-            assert got[r, w] == min(r + 1 + w, 6)
+    n = int(got.count)
+    pairs = [
+        frozenset((int(a), int(b))) for a, b in zip(got.first[:n], got.second[:n], strict=True)
+    ]
+    assert len(pairs) == len(set(pairs))
+    assert set(pairs) == overlapping(lo, hi, gap)
+    small = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 2, short)
+    assert not bool(small.complete)  # five tall boxes do not fit two rows
 
 
 def test_broad_phase_configuration_errors() -> None:
@@ -261,6 +284,6 @@ def test_broad_phase_configuration_errors() -> None:
 
 def test_check_system_compares_the_broad_phase_with_the_generic_rollout() -> None:
     w = world(64)
-    states, _, _ = crowded_states(64, "swept", STATES[64])
+    states, _ = crowded_states(64, STATES[64])
     few = jax.tree.map(lambda x: x[:16], states)
     assert check_system(w, few) == {"states": 16, "agent_states": 16 * 64}

@@ -3,18 +3,19 @@
 Under the braking backup every car's rollout depends on its own state alone: it brakes in a
 straight line. So, once per shield decision, the trajectories of both possible first actions
 of every car (its proposed action or the backup) are simulated with the world's own `step`,
-a sort-and-sweep over their bounding boxes finds the pairs of cars (and car-obstacle pairs)
-that can come within a clearance at all, and for those pairs only the first contact step of
-each of the four combinations of first actions is computed with the dense test's formula.
-A recoverability check of a configuration b is then a lookup: agent i is recoverable when
-it stops (speed 0) within the horizon before its first contact. This equals the shield's
-generic rollout bit for bit (tests/test_broad_phase.py) and is reported incomplete (the
-shield then runs its generic rollout) when the pair list would overflow its capacity.
+a sort-and-sweep in strips over their bounding boxes (`mamps.geometry.sweep_pairs`) finds
+the pairs of cars (and car-obstacle pairs) that can come within a clearance at all, and for
+those pairs only the first contact step of each combination of first actions is computed
+with the dense test's formula (four for two cars, two for a car and an obstacle, which has
+one trajectory). A recoverability check of a configuration b is then a lookup: agent i is
+recoverable when it stops (speed 0) within the horizon before its first contact. This equals
+the shield's generic rollout bit for bit (tests/test_broad_phase.py) and is reported
+incomplete (the shield then runs its generic rollout) when the pair list would overflow its
+capacity.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import equinox as eqx
@@ -26,17 +27,11 @@ from mamps.cars import CarState, CarWorld, _sincos
 from mamps.geometry import broad_phase_slack, segment_within, sweep_pairs, within
 
 
-def sweep_window(world: CarWorld) -> int:
-    """Boxes after each box (in lo_x order) that the sweep compares it with.
-
-    At a fixed density in the plane, the boxes per metre of x grow as sqrt(N + M), and so
-    does the window that covers a box's neighbourhood.
-    """
-    return 32 + 2 * math.isqrt(world.n_agents + world.n_obstacles)
-
-
 def wide_capacity(world: CarWorld) -> int:
-    """Dense rows for boxes the sweep window does not cover (fast cars, crowds)."""
+    """Dense rows for boxes too tall for the sweep's strips or beyond its window.
+
+    Those are fast cars and crowds; more of them than this: incomplete.
+    """
     return max(16, (world.n_agents + world.n_obstacles) // 32)
 
 
@@ -47,23 +42,29 @@ def pair_capacity(world: CarWorld) -> int:
     return 4 * (world.n_agents + world.n_obstacles)
 
 
-ROW_CAPACITY = 16
-"""Candidate partners kept per box by the sweep (64 per wide box); more: incomplete."""
+SWEEP_WINDOW = 16
+"""Boxes after each box (in (strip, lo_x) order) that the sweep compares it with. The
+strips keep the boxes per metre of a strip independent of N at a fixed density."""
+SHORT_HEIGHT = 2.0
+"""Boxes up to this height (m; a car braking from about 2 m/s along y) set the height of
+the sweep's strips; taller ones, where there are more than a few, are compared with every
+box instead."""
 CONTACT_CHUNK = 16
-"""Rollout steps per iteration of the contact test's loop."""
-PAIR_TIERS = (64, 256, 1024, 4096)
-"""Pair-list sizes the contact stage is compiled for (one `lax.switch` branch each, plus
-`pair_capacity`): its cost follows the pairs a state has, not the capacity."""
+"""Rollout steps per iteration of the contact test's inner loop."""
+PAIR_BLOCK = 128
+"""Pairs per iteration of the contact test's outer loop: its cost follows the pairs a state
+has (rounded up to a block), not the capacity of the list."""
 
 
 class Tracks(eqx.Module):
     """Both variants' trajectories; step k is the state after k steps (k = 0 .. horizon).
 
-    Variant 0 brakes from the start; variant 1 first takes the proposed action.
+    Variant 0 brakes from the start; variant 1 first takes the proposed action. The rows run
+    on past the horizon to a whole number of CONTACT_CHUNKs (the cars at rest there).
     """
 
-    x: Array  # (2, N, horizon + 1) float32: positions, car-major (rows are gathered)
-    y: Array  # (2, N, horizon + 1) float32
+    x: Array  # (2, N, chunks * CONTACT_CHUNK + 1) float32: positions, car-major (rows are gathered)
+    y: Array  # (2, N, chunks * CONTACT_CHUNK + 1) float32
     stop: Array  # (2, N) int32: first k >= 1 with the car at rest (horizon + 1: never)
 
 
@@ -71,89 +72,203 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     """`Tracks` for the backup (variant 0) and `first_actions` (variant 1).
 
     The first step is the world's `step`; the `horizon - 1` braking steps after it are its
-    formula `_euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 .. horizon).
+    formula `_euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 .. horizon), for both
+    variants at once, CONTACT_CHUNK steps per loop iteration (unrolled: a loop iteration
+    costs XLA's CPU backend more than a step), and only until the last car stops: a car at
+    rest stays where it is, bit for bit (x + 0 cos dt == x), so the rest of each row repeats
+    its last position.
     """
     brake = world.backup(state)
     accel, steer = brake[:, 0], brake[:, 1]
+    start = jnp.stack([world.step(state, a).agents for a in (brake, first_actions)])  # (2, N, 4)
+    # Braking straight keeps the heading (theta + (v / L) tan(0) dt == theta exactly), so the
+    # steps' sin and cos are taken once.
+    sincos = _sincos(start[..., 3])
+    never = horizon + 1
+    chunks = max(1, -(-(horizon - 1) // CONTACT_CHUNK))  # of the steps k = 2 .. horizon
 
-    def run(first: Array) -> tuple[Array, Array, Array]:
-        start = world.step(state, first).agents
-        # Braking straight keeps the heading (theta + (v / L) tan(0) dt == theta exactly), so
-        # the step's sin and cos are taken once.
-        sincos = _sincos(start[:, 3])
+    class Loop(eqx.Module):
+        chunk: Array  # () int32: chunks done
+        agents: Array  # (2, N, 4): the state after the last step done
+        stop: Array  # (2, N) int32
+        x: Array  # (chunks, CONTACT_CHUNK, 2, N): positions at k = 2 + CONTACT_CHUNK c + j
+        y: Array  # (chunks, CONTACT_CHUNK, 2, N)
 
-        def body(a: Array, _: None) -> tuple[Array, tuple[Array, Array, Array]]:
-            nxt = world._euler(a, accel, steer, lambda _: sincos)
-            return nxt, (nxt[:, 0], nxt[:, 1], nxt[:, 2])
+    def moving(c: Loop) -> Array:
+        return (c.chunk < chunks) & jnp.any(c.stop == never)
 
-        _, rest = jax.lax.scan(body, start, None, length=horizon - 1)  # 3 x (horizon - 1, N)
-        x, y, v = (
-            jnp.concatenate([state.agents[None, :, i], start[None, :, i], rest[i]]).T
-            for i in range(3)
+    def body(c: Loop) -> Loop:
+        def step(carry: tuple[Array, Array], j: Array) -> tuple[tuple[Array, Array], Array]:
+            agents, stop = carry
+            nxt = world._euler(agents, accel, steer, lambda _: sincos)
+            k = 2 + CONTACT_CHUNK * c.chunk + j
+            stop = jnp.where((stop == never) & (nxt[..., 2] == 0) & (k <= horizon), k, stop)
+            return (nxt, stop), nxt[..., :2]
+
+        steps = jnp.arange(CONTACT_CHUNK, dtype=jnp.int32)
+        (agents, stop), xy = jax.lax.scan(step, (c.agents, c.stop), steps, unroll=True)
+        return Loop(
+            chunk=c.chunk + 1,
+            agents=agents,
+            stop=stop,
+            x=jax.lax.dynamic_update_index_in_dim(c.x, xy[..., 0], c.chunk, 0),
+            y=jax.lax.dynamic_update_index_in_dim(c.y, xy[..., 1], c.chunk, 0),
         )
-        return x, y, v
 
-    x, y, v = (jnp.stack(parts) for parts in zip(run(brake), run(first_actions), strict=True))
-    return Tracks(x=x, y=y, stop=first_step(v[:, :, 1:] == 0, axis=2))
+    shape = (chunks, CONTACT_CHUNK, *start.shape[:2])
+    first = Loop(
+        chunk=jnp.asarray(0, jnp.int32),
+        agents=start,
+        stop=jnp.where(start[..., 2] == 0, 1, never).astype(jnp.int32),
+        x=jnp.zeros(shape),
+        y=jnp.zeros(shape),
+    )
+    end = jax.lax.while_loop(moving, body, first)
+    # rows of k = 0 .. CONTACT_CHUNK * ceil(horizon / CONTACT_CHUNK), as the contact test's
+    # windows read them (past the horizon: the last position reached)
+    length = -(-horizon // CONTACT_CHUNK) * CONTACT_CHUNK + 1
+    rest = jnp.arange(chunks)[:, None, None, None] >= end.chunk
+
+    def rows(i: int, steps: Array) -> Array:
+        last = end.agents[..., i]
+        steps = jnp.where(rest, last, steps).reshape(-1, *last.shape)
+        extra = jnp.broadcast_to(last, (max(0, length - 2 - len(steps)), *last.shape))
+        both = jnp.broadcast_to(state.agents[:, i], last.shape)
+        k = jnp.concatenate([both[None], start[None, ..., i], steps, extra])[:length]
+        return jnp.moveaxis(k, 0, -1)
+
+    return Tracks(x=rows(0, end.x), y=rows(1, end.y), stop=end.stop)
 
 
-def first_step(flags: Array, axis: int) -> Array:
-    """1 + the index of the first True along `axis` (len + 1 where there is none).
+class Pairs(eqx.Module):
+    """Candidate pairs split by kind, each list packed to its front."""
 
-    A min over masked indices rather than argmax, whose variadic reduction is a slow path
-    of XLA's CPU backend.
+    cars: Array  # (2, P) int32: pairs of agents (a, b)
+    n_cars: Array  # () int32: slots of `cars` in use
+    obstacles: Array  # (2, P) int32: (agent, obstacle index into state.obstacles)
+    n_obstacles: Array  # () int32: slots of `obstacles` in use
+    complete: Array  # () bool: every candidate pair is in the lists
+
+
+def candidate_pairs(world: CarWorld, state: CarState, tracks: Tracks) -> Pairs:
+    """The pairs of `tracks` whose boxes come within their clearance plus the slack.
+
+    A car's box holds everything it passes through in either variant; an obstacle's is a
+    point. A pair left out is farther apart than its cut-off along x or y.
     """
-    size = flags.shape[axis]
-    shape = [1] * flags.ndim
-    shape[axis] = size
-    steps = jnp.arange(1, size + 1, dtype=jnp.int32).reshape(shape)
-    return jnp.min(jnp.where(flags, steps, size + 1), axis=axis)
+    n, m = world.n_agents, world.n_obstacles
+    z = state.obstacles
+    lo = jnp.concatenate(
+        [jnp.stack([jnp.min(t, axis=(0, 2)) for t in (tracks.x, tracks.y)], -1), z]
+    )
+    hi = jnp.concatenate(
+        [jnp.stack([jnp.max(t, axis=(0, 2)) for t in (tracks.x, tracks.y)], -1), z]
+    )
+    slack = broad_phase_slack(jnp.max(jnp.abs(jnp.concatenate([lo, hi]))))
+    agent_gap = jnp.float32(world.agent_clearance / 2)
+    obstacle_gap = jnp.float32(world.obstacle_clearance - world.agent_clearance / 2)
+    gap = jnp.concatenate([jnp.full(n, agent_gap), jnp.full(m, obstacle_gap)]) + slack
+
+    def allowed(a: Array, b: Array) -> Array:
+        return (a < n) | (b < n)  # never two obstacles
+
+    capacity = pair_capacity(world)
+    found = sweep_pairs(
+        lo, hi, gap, allowed, SWEEP_WINDOW, wide_capacity(world), capacity, SHORT_HEIGHT
+    )
+    # the agent first; a pair of agents may come twice, which the minimum of `check` absorbs
+    swap = found.first >= n
+    a = jnp.where(swap, found.second, found.first)
+    b = jnp.where(swap, found.first, found.second)
+    used = jnp.arange(capacity) < found.count
+    to_cars = used & (b < n)
+    slot_cars = jnp.cumsum(to_cars, dtype=jnp.int32) - 1
+    slot_obstacles = jnp.arange(capacity, dtype=jnp.int32) - 1 - slot_cars  # the others before
+
+    def pack(keep: Array, slot: Array, second: Array) -> Array:
+        target = jnp.where(keep, slot, capacity)  # capacity: dropped
+        out = jnp.zeros((2, capacity + 1), jnp.int32)
+        return out.at[0, target].set(a).at[1, target].set(second)[:, :capacity]
+
+    n_cars = slot_cars[-1] + 1
+    return Pairs(
+        cars=pack(to_cars, slot_cars, b),
+        n_cars=n_cars,
+        obstacles=pack(used & (b >= n), slot_obstacles, b - n),
+        n_obstacles=found.count - n_cars,
+        complete=found.complete,
+    )
 
 
 def first_contacts(
-    world: CarWorld, x: Array, y: Array, first: Array, second: Array, need: Array
+    world: CarWorld,
+    rows: Callable[[Array], tuple[list[tuple[Array, Array]], list[tuple[Array, Array]]]],
+    pairs: Array,
+    count: Array,
+    need: Array,
+    clear_sq: Array,
+    combinations: int,
+    horizon: int,
 ) -> Array:
-    """(4, P) first contact step of each pair for each combination 2 v_first + v_second.
+    """(combinations, P): the first contact step of each listed pair, per pair of variants.
 
-    `x`, `y` (2, N + M, horizon + 1) are the tracks of agents and (constant) obstacles. Pair
-    p is tested up to step `need[p]` (0 for padding); a contact after it, or none, reads
-    horizon + 1. The steps are tested in chunks of CONTACT_CHUNK, only as far as the
-    largest `need` (the slowest car to stop among the pairs), not the whole horizon.
+    Combination c is v_first * len(second rows) + v_second; no contact reads horizon + 1.
+    `rows(block)` gives, for a block of PAIR_BLOCK pair indices, the tracks of the first and
+    second members, one (x, y) per variant, each (PAIR_BLOCK, steps + 1) or (PAIR_BLOCK, 1)
+    for an obstacle. Pair p is tested up to step `need[p]`; a contact after it reads
+    horizon + 1. The blocks run up to `count` pairs, and each block's steps are tested in
+    chunks of CONTACT_CHUNK only as far as its largest `need` (the slowest car to stop).
     """
-    size, steps = first.shape[0], x.shape[-1] - 1
-    clear_sq = jnp.asarray(world._clearances()[0])[second][:, None]
-    chunks = -(-steps // CONTACT_CHUNK)
-    pad = ((0, 0), (0, chunks * CONTACT_CHUNK - steps))
-    rows = [
-        [jnp.pad(track[v][index], pad, mode="edge") for track in (x, y)]
-        for v in (0, 1)
-        for index in (first, second)
-    ]  # [v_first rows of first, v_first rows of second, v = 1 ...], each [x, y]
+    size = pairs.shape[1]
+    blocks = -(-size // PAIR_BLOCK)
+    pad = blocks * PAIR_BLOCK - size
+    pairs = jnp.pad(pairs, ((0, 0), (0, pad)))
+    need = jnp.pad(jnp.where(jnp.arange(size) < count, need, 0), (0, pad))  # 0: padding
+    clear_sq = jnp.pad(clear_sq, (0, pad))
+    never = horizon + 1
     step_of = jnp.arange(1, CONTACT_CHUNK + 1, dtype=jnp.int32)[None]
-    last = jnp.max(need)
 
-    def chunk(c: tuple[Array, Array]) -> tuple[Array, Array]:
-        start, found = c
-        k = start + step_of  # (1, chunk): the steps tested
-        out = []
-        for v_first in (0, 1):
-            for v_second in (0, 1):
-                (xa, ya), (xb, yb) = rows[2 * v_first], rows[2 * v_second + 1]
-                rx, ry = (
-                    jax.lax.dynamic_slice_in_dim(a, start, CONTACT_CHUNK + 1, axis=1)
-                    - jax.lax.dynamic_slice_in_dim(b, start, CONTACT_CHUNK + 1, axis=1)
-                    for a, b in ((xa, xb), (ya, yb))
-                )  # the dense test's p_i - q_j
-                if world.safety == "swept":
-                    hit = segment_within(rx[:, :-1], ry[:, :-1], rx[:, 1:], ry[:, 1:], clear_sq)
-                else:
-                    hit = within(rx[:, 1:], ry[:, 1:], clear_sq)
-                hit = hit & (k <= need[:, None])
-                out.append(jnp.min(jnp.where(hit, k, steps + 1), axis=1))
-        return start + CONTACT_CHUNK, jnp.minimum(found, jnp.stack(out))
+    def block(c: tuple[Array, Array]) -> tuple[Array, Array]:
+        i, found = c
+        at = i * PAIR_BLOCK
+        members = jax.lax.dynamic_slice_in_dim(pairs, at, PAIR_BLOCK, axis=1)
+        firsts, seconds = rows(members)
+        block_need = jax.lax.dynamic_slice_in_dim(need, at, PAIR_BLOCK)[:, None]
+        block_clear = jax.lax.dynamic_slice_in_dim(clear_sq, at, PAIR_BLOCK)[:, None]
 
-    start = (jnp.asarray(0, jnp.int32), jnp.full((4, size), steps + 1, jnp.int32))
-    return jax.lax.while_loop(lambda c: c[0] < last, chunk, start)[1]
+        def window(a: Array, start: Array) -> Array:
+            if a.shape[1] == 1:
+                return a
+            return jax.lax.dynamic_slice_in_dim(a, start, CONTACT_CHUNK + 1, axis=1)
+
+        def chunk(d: tuple[Array, Array]) -> tuple[Array, Array]:
+            start, hits = d
+            k = start + step_of  # (1, chunk): the steps tested
+            out = []
+            for xa, ya in firsts:
+                for xb, yb in seconds:
+                    # the dense test's p_i - q_j
+                    rx = window(xa, start) - window(xb, start)
+                    ry = window(ya, start) - window(yb, start)
+                    if world.safety == "swept":
+                        hit = segment_within(
+                            rx[:, :-1], ry[:, :-1], rx[:, 1:], ry[:, 1:], block_clear
+                        )
+                    else:
+                        hit = within(rx[:, 1:], ry[:, 1:], block_clear)
+                    hit = hit & (k <= block_need)
+                    out.append(jnp.min(jnp.where(hit, k, never), axis=1))
+            return start + CONTACT_CHUNK, jnp.minimum(hits, jnp.stack(out))
+
+        last = jnp.max(block_need)
+        none = jnp.full((combinations, PAIR_BLOCK), never, jnp.int32)
+        start = (jnp.asarray(0, jnp.int32), none)
+        hits = jax.lax.while_loop(lambda d: d[0] < last, chunk, start)[1]
+        return i + 1, jax.lax.dynamic_update_slice_in_dim(found, hits, at, axis=1)
+
+    used = -(-count // PAIR_BLOCK)
+    start = (jnp.asarray(0, jnp.int32), jnp.full((combinations, size + pad), never, jnp.int32))
+    return jax.lax.while_loop(lambda c: c[0] < used, block, start)[1][:, :size]
 
 
 def recovery_check(
@@ -165,51 +280,48 @@ def recovery_check(
     shield has replaced non-finite proposals by the backup). `complete` is False when the
     broad phase overflowed; `check` must then not be used.
     """
-    n, m = world.n_agents, world.n_obstacles
+    n = world.n_agents
     tracks = trajectories(world, state, first_actions, horizon)
-    z = jnp.broadcast_to(state.obstacles.T[None, :, :, None], (2, 2, m, horizon + 1))
-    x = jnp.concatenate([tracks.x, z[:, 0]], axis=1)  # (2, N + M, horizon + 1)
-    y = jnp.concatenate([tracks.y, z[:, 1]], axis=1)
-    # boxes around everything each agent can pass through, in either variant
-    lo = jnp.stack([jnp.min(x, axis=(0, 2)), jnp.min(y, axis=(0, 2))], axis=-1)
-    hi = jnp.stack([jnp.max(x, axis=(0, 2)), jnp.max(y, axis=(0, 2))], axis=-1)
-    slack = broad_phase_slack(jnp.max(jnp.abs(jnp.concatenate([lo, hi]))))
-    agent_gap = jnp.float32(world.agent_clearance / 2)
-    obstacle_gap = jnp.float32(world.obstacle_clearance - world.agent_clearance / 2)
-    gap = jnp.concatenate([jnp.full(n, agent_gap), jnp.full(m, obstacle_gap)]) + slack
+    pairs = candidate_pairs(world, state, tracks)
+    clear_sq = jnp.asarray(world._clearances()[0])
+    stop = jnp.minimum(jnp.max(tracks.stop, axis=0), horizon)
 
-    def allowed(a: Array, b: Array) -> Array:
-        return (a < n) | (b < n)  # never two obstacles
+    def track_rows(index: Array) -> list[tuple[Array, Array]]:
+        return [(tracks.x[v][index], tracks.y[v][index]) for v in (0, 1)]
 
-    capacity = pair_capacity(world)
-    pairs = sweep_pairs(
-        lo, hi, gap, allowed, sweep_window(world), wide_capacity(world), ROW_CAPACITY, capacity
-    )
-    # put the agent first; a pair of agents may come twice, which the minimum absorbs
-    swap = pairs.first >= n
-    first = jnp.where(swap, pairs.second, pairs.first)
-    second = jnp.where(swap, pairs.first, pairs.second)
+    def car_rows(block: Array) -> tuple[list[tuple[Array, Array]], list[tuple[Array, Array]]]:
+        return track_rows(block[0]), track_rows(block[1])
 
-    stop = jnp.concatenate([jnp.minimum(jnp.max(tracks.stop, axis=0), horizon), jnp.zeros(m, int)])
-    need = jnp.where(jnp.arange(capacity) < pairs.count, jnp.maximum(stop[first], stop[second]), 0)
-    tiers = sorted({t for t in PAIR_TIERS if t < capacity} | {capacity})
+    def obstacle_rows(
+        block: Array,
+    ) -> tuple[list[tuple[Array, Array]], list[tuple[Array, Array]]]:
+        z = state.obstacles[block[1]]
+        return track_rows(block[0]), [(z[:, :1], z[:, 1:])]
 
-    def tier(size: int) -> Callable[[], Array]:
-        def contacts() -> Array:
-            found = first_contacts(world, x, y, first[:size], second[:size], need[:size])
-            return jnp.pad(found, ((0, 0), (0, capacity - size)), constant_values=horizon + 1)
-
-        return contacts
-
-    which = jnp.searchsorted(jnp.asarray(tiers), pairs.count)
-    contact = jax.lax.switch(jnp.minimum(which, len(tiers) - 1), [tier(t) for t in tiers])
+    cars, obstacles = pairs.cars, pairs.obstacles
+    car_need = jnp.maximum(stop[cars[0]], stop[cars[1]])
+    car_hits = first_contacts(
+        world, car_rows, cars, pairs.n_cars, car_need, clear_sq[cars[1]], 4, horizon
+    )  # (4, P): combination 2 b_a + b_b
+    obstacle_hits = first_contacts(
+        world,
+        obstacle_rows,
+        obstacles,
+        pairs.n_obstacles,
+        stop[obstacles[0]],
+        clear_sq[n + obstacles[1]],
+        2,
+        horizon,
+    )  # (2, P): combination b_a
+    never = jnp.full((2, n), horizon + 1, jnp.int32)
+    by_variant = never.at[:, obstacles[0]].min(obstacle_hits)  # (2, N): first obstacle contact
 
     def check(use_learned: Array) -> Array:
-        b = jnp.concatenate([use_learned, jnp.zeros(m, bool)]).astype(jnp.int32)
-        combo = 2 * b[first] + b[second]
-        at = jnp.take_along_axis(contact, combo[None], axis=0)[0]
-        never = jnp.full(n + m, horizon + 1, jnp.int32)
-        hit = never.at[first].min(at).at[second].min(at)[:n]
+        b = use_learned.astype(jnp.int32)
+        combo = 2 * b[cars[0]] + b[cars[1]]
+        at = jnp.take_along_axis(car_hits, combo[None], axis=0)[0]
+        hit = jnp.where(use_learned, by_variant[1], by_variant[0])
+        hit = hit.at[cars[0]].min(at).at[cars[1]].min(at)
         own_stop = jnp.where(use_learned, tracks.stop[1], tracks.stop[0])
         return (own_stop <= horizon) & (hit > own_stop)
 

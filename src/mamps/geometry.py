@@ -7,7 +7,6 @@ dense test and the broad phase compute each pair's contact with the same float o
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import equinox as eqx
@@ -65,6 +64,10 @@ class SweepPairs(eqx.Module):
     complete: Array  # () bool: every candidate pair is in the list
 
 
+WIDE_BLOCK = 16
+"""Wide boxes compared with every box per iteration of `sweep_pairs`' wide loop."""
+
+
 def sweep_pairs(
     lo: Array,
     hi: Array,
@@ -72,31 +75,48 @@ def sweep_pairs(
     allowed: Callable[[Array, Array], Array],
     window: int,
     wide_capacity: int,
-    row_capacity: int,
     capacity: int,
+    short_height: float,
 ) -> SweepPairs:
-    """Every pair of boxes that come within `gap` of each other, by sort and sweep.
+    """Every pair of boxes that come within `gap` of each other, by sort and sweep in strips.
 
     Boxes are axis-aligned, `lo` and `hi` (K, 2) their corners. Boxes a and b are a candidate
     pair when their gaps along x and along y are both below `gap[a] + gap[b]` (each box's
-    share of the pair's cut-off) and `allowed(a, b)` holds. The boxes are sorted by lo_x;
-    each box is compared with the `window` boxes after it, and a box whose window does not
-    reach past its own hi_x plus the largest possible gap (a wide box, or a crowd) is instead
-    compared with every box, in one of `wide_capacity` dense rows. The candidates are packed
-    into `capacity` slots, at most `row_capacity` per box (4 x that per wide box).
-    `complete` is False when more wide boxes, pairs of one box or pairs turned up than there
-    is room for: the list may then miss pairs, and the caller must not rely on it.
-    Otherwise the list holds every candidate pair (some possibly twice), so it is exact as a
-    broad phase: a pair left out is farther apart than the cut-off along x or y.
+    share of the pair's cut-off) and `allowed(a, b)` holds.
+
+    The plane is cut into horizontal strips of height h twice, the second grid shifted by
+    h / 2: two y values closer than h / 2 share a strip in at least one grid (the two grids'
+    strip edges alternate h / 2 apart). h / 2 is the height of the tallest short box plus
+    both cut-offs and a float32 margin, so the lo_y of two short boxes of a pair are closer
+    than that. A box is short when it is no taller than `short_height` or than the
+    (wide_capacity / 2)-th tallest box (so at most wide_capacity / 2 boxes are not). In each
+    grid the boxes are sorted by (strip, lo_x) and each is compared with the `window` boxes
+    after it; a pair is taken from the first grid where its boxes share a strip. At a fixed
+    density the boxes per metre of a strip do not grow with K, so neither does `window`. A
+    box that is not short, or whose window does not reach past its own hi_x plus the largest
+    cut-off in either grid (a fast car, a crowd), is compared with every box instead, in one
+    of `wide_capacity` dense rows. So each candidate pair is listed once, and a pair left
+    out is farther apart than its cut-off along x or y: the list is exact as a broad phase.
+    It is packed into `capacity` slots; `complete` is False when more wide boxes or more
+    pairs turned up than there is room for (the list may then miss pairs, and the caller
+    must not rely on it).
     """
     k = lo.shape[0]
-    order = jnp.argsort(lo[:, 0], stable=True).astype(jnp.int32)
-    lo_s, hi_s, gap_s = lo[order], hi[order], gap[order]
-    reach = hi_s[:, 0] + gap_s + jnp.max(gap)  # the farthest lo_x a later partner can have
-    ranks = jnp.arange(k, dtype=jnp.int32)
-    beyond = jnp.minimum(ranks + window + 1, k - 1)
-    covered = (ranks + window + 1 >= k) | (lo_s[beyond, 0] > reach)
-    n_wide = jnp.sum(~covered)
+    index = jnp.arange(k, dtype=jnp.int32)
+    g_max = jnp.max(gap)
+    # the strips' height: 2 (the tallest short box + both cut-offs + a float32 margin)
+    height = hi[:, 1] - lo[:, 1]
+    tall_count = max(1, min(k, wide_capacity // 2))
+    tallest = jax.lax.top_k(jnp.where(height >= 0, height, jnp.inf), tall_count)[0]
+    cut = jnp.minimum(tallest[0], jnp.maximum(tallest[-1], short_height))
+    scale = jnp.max(jnp.where(jnp.isfinite(lo), jnp.abs(lo), 0))
+    reach_y = 2 * g_max + broad_phase_slack(scale)
+    half = cut + reach_y
+    short = height + reach_y <= half  # False for NaN
+    strip_of = [
+        jnp.floor(jnp.clip(lo[:, 1] / (2 * half) + shift, -(2.0**30), 2.0**30)).astype(jnp.int32)
+        for shift in (0.0, 0.5)
+    ]
 
     def overlap(lo_a: Array, hi_a: Array, lo_b: Array, hi_b: Array, g: Array) -> Array:
         return (
@@ -106,70 +126,100 @@ def sweep_pairs(
             & (lo_a[..., 1] - hi_b[..., 1] < g)
         )
 
-    # the windows: sorted rank r against r+1 .. r+W (only for covered boxes)
-    def slide(a: Array) -> Array:
-        return sliding_windows(a, window)  # (K, W, ...): a[r + 1 + w]
+    # each grid: sorted by (strip, lo_x); windows of the next `window` boxes
+    grids = []
+    covered = short
+    for strip in strip_of:
+        _, _, order = jax.lax.sort((strip, lo[:, 0], index), num_keys=2)
+        s_strip, lo_s, hi_s, gap_s = strip[order], lo[order], hi[order], gap[order]
+        beyond = jnp.minimum(index + window + 1, k - 1)
+        fits = (
+            (index + window + 1 >= k)
+            | (s_strip[beyond] != s_strip)
+            | (lo_s[beyond, 0] > hi_s[:, 0] + gap_s + g_max)
+        )
+        covered = covered & jnp.zeros(k, bool).at[order].set(fits)
+        grids.append((order, s_strip, lo_s, hi_s, gap_s))
+    wide = ~covered
 
-    lo_n, hi_n, gap_n, order_n = slide(lo_s), slide(hi_s), slide(gap_s), slide(order)
-    a_win = jnp.broadcast_to(order[:, None], (k, window))
-    b_win = order_n
-    win_ok = (
-        (ranks[:, None] + jnp.arange(1, window + 1)[None] < k)
-        & covered[:, None]
-        & overlap(lo_s[:, None], hi_s[:, None], lo_n, hi_n, gap_s[:, None] + gap_n)
-        & allowed(a_win, b_win)
+    # the windows, one shift at a time: sorted rank r against rank r + w (w = 1 .. W), each a
+    # fused elementwise pass over slices (no (K, W) copies of the boxes)
+    flags, firsts, seconds = [], [], []
+    for g, (order, s_strip, lo_s, hi_s, gap_s) in enumerate(grids):
+        narrow_s, first_strip_s = ~wide[order], strip_of[0][order]
+        columns = (order, s_strip, lo_s, hi_s, gap_s, narrow_s, first_strip_s)
+        padded = [
+            jnp.concatenate([c, jnp.broadcast_to(c[-1:], (window, *c.shape[1:]))]) for c in columns
+        ]
+        for w in range(1, window + 1):
+            order_n, strip_n, lo_n, hi_n, gap_n, narrow_n, first_strip_n = (
+                c[w : w + k] for c in padded
+            )
+            ok = (
+                (index + w < k)
+                & (strip_n == s_strip)
+                & narrow_s
+                & narrow_n
+                & overlap(lo_s, hi_s, lo_n, hi_n, gap_s + gap_n)
+                & allowed(order, order_n)
+            )
+            if g == 1:  # listed by the first grid already
+                ok = ok & (first_strip_n != first_strip_s)
+            flags.append(ok)
+            firsts.append(order)
+            seconds.append(order_n)
+    # slots: a box's offset (a cumsum over the 2K boxes of both grids) plus the rank of the
+    # shift among its flagged ones (running sums over the W shifts: XLA's CPU cumsum over all
+    # 2K x W flags costs more than the rest of the sweep)
+    ok = jnp.stack(flags).reshape(2, window, k)
+    running = [flags[0].astype(jnp.int32), flags[window].astype(jnp.int32)]
+    ranks = [running]
+    for w in range(1, window):
+        running = [r + f for r, f in zip(running, (flags[w], flags[window + w]), strict=True)]
+        ranks.append(running)
+    rank = jnp.stack([jnp.stack(r) for r in ranks], axis=1)  # (2, W, K)
+    per_box = rank[:, -1].ravel()
+    before = (jnp.cumsum(per_box, dtype=jnp.int32) - per_box).reshape(2, 1, k)
+    slot = before + rank - 1
+    target = jnp.where(ok & (slot < capacity), slot, capacity).ravel()  # capacity: dropped
+    first = jnp.zeros(capacity + 1, jnp.int32).at[target].set(jnp.stack(firsts).ravel())
+    second = jnp.zeros(capacity + 1, jnp.int32).at[target].set(jnp.stack(seconds).ravel())
+    count = jnp.sum(per_box, dtype=jnp.int32)
+
+    # the wide boxes: each against every box, WIDE_BLOCK at a time
+    n_wide = jnp.sum(wide, dtype=jnp.int32)
+    rows = -(-wide_capacity // WIDE_BLOCK) * WIDE_BLOCK
+    wide_at = jnp.nonzero(wide, size=rows, fill_value=0)[0].astype(jnp.int32)
+
+    def wide_block(c: tuple[Array, Array, Array, Array]) -> tuple[Array, Array, Array, Array]:
+        i, first, second, count = c
+        a = jax.lax.dynamic_slice_in_dim(wide_at, i * WIDE_BLOCK, WIDE_BLOCK)
+        live = i * WIDE_BLOCK + jnp.arange(WIDE_BLOCK) < jnp.minimum(n_wide, wide_capacity)
+        b = index[None]
+        ok = (
+            live[:, None]
+            & (a[:, None] != b)
+            & (~wide[b] | (a[:, None] < b))  # a pair of wide boxes once
+            & overlap(lo[a][:, None], hi[a][:, None], lo[None], hi[None], gap[a][:, None] + gap)
+            & allowed(a[:, None], b)
+        ).ravel()
+        slot = count + jnp.cumsum(ok, dtype=jnp.int32) - 1
+        target = jnp.where(ok & (slot < capacity), slot, capacity)
+        first = first.at[target].set(jnp.broadcast_to(a[:, None], (WIDE_BLOCK, k)).ravel())
+        second = second.at[target].set(jnp.broadcast_to(b, (WIDE_BLOCK, k)).ravel())
+        return i + 1, first, second, count + jnp.sum(ok, dtype=jnp.int32)
+
+    blocks = -(-jnp.minimum(n_wide, wide_capacity) // WIDE_BLOCK)
+    _, first, second, count = jax.lax.while_loop(
+        lambda c: c[0] < blocks, wide_block, (jnp.asarray(0, jnp.int32), first, second, count)
     )
-    # the wide boxes: each against every box
-    wide_rank = jnp.nonzero(~covered, size=wide_capacity, fill_value=0)[0]
-    has_row = jnp.arange(wide_capacity) < n_wide
-    a_wide = jnp.broadcast_to(order[wide_rank][:, None], (wide_capacity, k))
-    b_wide = jnp.broadcast_to(ranks[None], (wide_capacity, k))
-    lo_w, hi_w, gap_w = lo_s[wide_rank][:, None], hi_s[wide_rank][:, None], gap_s[wide_rank]
-    wide_ok = (
-        has_row[:, None]
-        & (a_wide != b_wide)
-        & overlap(lo_w, hi_w, lo[None], hi[None], gap_w[:, None] + gap[None])
-        & allowed(a_wide, b_wide)
-    )
-
-    # each row's candidates to its first `row_capacity` slots (top_k: XLA's CPU cumsum over
-    # all K x W flags would cost more than the rest of the sweep), then one packing
-    def rows(ok: Array, a: Array, b: Array, room: int) -> tuple[Array, Array, Array, Array]:
-        room = min(room, ok.shape[1])
-        _, at = jax.lax.top_k(ok.astype(jnp.float32), room)
-        count = jnp.sum(ok, axis=1)
-        kept = jnp.arange(room)[None] < count[:, None]
-        pick = functools.partial(jnp.take_along_axis, indices=at, axis=1)
-        return kept, pick(a), pick(b), jnp.all(count <= room)
-
-    win_kept, win_a, win_b, win_fits = rows(win_ok, a_win, b_win, row_capacity)
-    wide_kept, wide_a, wide_b, wide_fits = rows(wide_ok, a_wide, b_wide, 4 * row_capacity)
-    firsts = jnp.concatenate([win_a.ravel(), wide_a.ravel()])
-    seconds = jnp.concatenate([win_b.ravel(), wide_b.ravel()])
-    keep = jnp.concatenate([win_kept.ravel(), wide_kept.ravel()])
-    slot = jnp.cumsum(keep, dtype=jnp.int32) - 1
-    count = slot[-1] + 1
-    target = jnp.where(keep & (slot < capacity), slot, capacity)  # capacity: dropped
-    first = jnp.zeros(capacity + 1, jnp.int32).at[target].set(firsts)[:capacity]
-    second = jnp.zeros(capacity + 1, jnp.int32).at[target].set(seconds)[:capacity]
-    complete = (n_wide <= wide_capacity) & win_fits & wide_fits & (count <= capacity)
+    complete = (n_wide <= wide_capacity) & (count <= capacity)
     return SweepPairs(
-        first=first, second=second, count=jnp.minimum(count, capacity), complete=complete
+        first=first[:capacity],
+        second=second[:capacity],
+        count=jnp.minimum(count, capacity),
+        complete=complete,
     )
-
-
-def sliding_windows(a: Array, window: int) -> Array:
-    """(K, window, ...) with row r holding a[r + 1], ..., a[r + window] (edge-padded).
-
-    Built from one tiled copy and a reshape (row w of a tiling with rows one longer than the
-    array starts w elements further on), with no gather.
-    """
-    k = a.shape[0]
-    padded = jnp.concatenate([a[1:], jnp.broadcast_to(a[-1:], (window, *a.shape[1:]))])
-    length = padded.shape[0]  # k - 1 + window
-    tiled = jnp.tile(padded, (window + 1,) + (1,) * (a.ndim - 1))
-    rows = tiled[: window * (length + 1)].reshape(window, length + 1, *a.shape[1:])
-    return jnp.moveaxis(rows[:, :k], 0, 1)
 
 
 def broad_phase_slack(scale: Array) -> Array:
