@@ -253,7 +253,8 @@ def write_trajectories(
         "dt": np.asarray(world.dt),
     }
     arrays.update({name: np.asarray(value) for name, value in extra.items()})
-    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # (stubs: allow_pickle)
+    # numpy's stubs read a **dict of arrays as the bool allow_pickle argument
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
     return path
 
 
