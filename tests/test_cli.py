@@ -11,8 +11,10 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import pytest
 
+import mamps
 from mamps.cars import CarWorld
 from mamps.cli import main, parse
 from mamps.maddpg import checkpoint as ckpt
@@ -319,3 +321,38 @@ def test_import_mamps_is_light_and_sets_synchronous_dispatch():
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     )
     assert done.stdout.splitlines() == ["[]", "True", "['mamps.maddpg', 'optax']"]
+
+
+def _flags_after_import(env: dict[str, str]) -> str:
+    code = "import os, mamps; print(repr(os.environ.get('XLA_FLAGS')))"
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+    )
+    return done.stdout.strip() or done.stderr.strip().splitlines()[-1]
+
+
+def test_import_mamps_sets_the_small_loop_threshold_unless_told_otherwise():
+    from mamps import SMALL_LOOP_BYTES
+
+    option = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MAMPS_SMALL_LOOP_BYTES")}
+    assert _flags_after_import(base) == repr(f"{option}{SMALL_LOOP_BYTES}")
+    assert _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "4096"}) == repr(f"{option}4096")
+    assert _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "0"}) == "None"
+    mine = "--xla_cpu_enable_fast_math=false"
+    assert _flags_after_import({**base, "XLA_FLAGS": mine}) == repr(
+        f"{mine} {option}{SMALL_LOOP_BYTES}"
+    )
+    theirs = "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"
+    assert _flags_after_import({**base, "XLA_FLAGS": theirs}) == repr(theirs)
+    bad = _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "lots"})
+    assert bad.startswith("ValueError: MAMPS_SMALL_LOOP_BYTES='lots' is invalid")
+
+
+def test_the_small_loop_threshold_puts_the_shield_loops_in_one_function():
+    # This process imported mamps before its first computation (conftest imports jax only).
+    world = mamps.CarWorld(n_agents=4, n_obstacles=4)
+    state = world.reset(jax.random.key(0))
+    text = jax.jit(mamps.Shield(world)).lower(state, jnp.zeros((4, 2))).compile().as_text()
+    if os.environ.get("MAMPS_SMALL_LOOP_BYTES", "") != "0":
+        assert text.count('xla_cpu_small_call="true"') >= 3  # search, rollout, stride

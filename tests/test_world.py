@@ -881,3 +881,61 @@ def test_observation_frames() -> None:
     np.testing.assert_allclose(ow[0, 11:13], [-0.6, 0.0], atol=1e-6)
     with pytest.raises(ValueError, match="observation_frame"):
         CarWorld(observation_frame="polar")  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- eager calls
+
+
+def test_eager_calls_run_one_compiled_program_with_the_traced_values() -> None:
+    from mamps import cars
+
+    world = CarWorld(n_agents=3, n_obstacles=2, backup_policy="swerve")
+    states = random_states(world, seed=5, count=4)
+    state = jax.tree.map(lambda a: a[1], states)
+    actions = jnp.asarray([[1.0, 0.3], [-0.5, -0.7], [jnp.nan, 0.0]], jnp.float32)
+    nxt = world.step(state, actions)
+    calls = {
+        "step": (state, actions),
+        "observe": (state,),
+        "safe": (state,),
+        "safe_step": (state, nxt),
+        "stable": (state,),
+        "backup": (state,),
+        "reached": (state,),
+        "reward": (state, actions, nxt),
+        "reset": (jax.random.key(3),),
+    }
+    cars._eager_program.cache_clear()
+    for name, args in calls.items():
+        eager = getattr(world, name)(*args)
+        traced = jax.jit(lambda *a, name=name: getattr(world, name)(*a))(*args)
+        for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(traced), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    assert cars._eager_program.cache_info().currsize == len(calls)
+    # a second call and an equal world reuse the programs; another world compiles its own
+    world.step(state, actions)
+    CarWorld(n_agents=3, n_obstacles=2, backup_policy="swerve").step(state, actions)
+    assert cars._eager_program.cache_info().currsize == len(calls)
+    CarWorld(n_agents=3, n_obstacles=2, backup_policy="brake").step(state, actions)
+    assert cars._eager_program.cache_info().currsize == len(calls) + 1
+    # inside a trace the method runs as written: no nested program in the jaxpr
+    plain = functools.partial(CarWorld.step.__wrapped__, world)  # type: ignore[attr-defined]
+    assert str(jax.make_jaxpr(world.step)(state, actions)) == str(
+        jax.make_jaxpr(plain)(state, actions)
+    )
+    # vmap and grad see tracers too
+    batched = jax.vmap(world.safe)(states)
+    assert batched.shape == (4, 3)
+    grad = jax.grad(lambda a: world.step(state, a).agents.sum())(actions.at[2, 0].set(0.5))
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_eager_calls_keep_the_input_errors() -> None:
+    world = CarWorld(n_agents=2, n_obstacles=1)
+    state = world.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match=r"actions has shape \(3, 2\); this world needs \(2, 2\)"):
+        world.step(state, jnp.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"disturbance has shape"):
+        CarWorld(n_agents=2, n_obstacles=1, disturbance=0.1).step(
+            state, jnp.zeros((2, 2)), jnp.zeros((3, 2))
+        )

@@ -4,12 +4,21 @@
 environment adapters (`load_policy`, `render`, `pettingzoo_env`, `jaxmarl_env`) load on
 first use.
 
-It also turns off JAX's CPU async dispatch, which costs tens of microseconds on every call of
-a small program with a loop, such as a batch-1 shield decision (measured in docs/shield.md).
-JAX reads the setting when its CPU backend starts, so it applies when `mamps` is imported
-before the first computation. To keep JAX's default, set `MAMPS_ASYNC_DISPATCH=1` before the
-import, or `jax.config.update("jax_cpu_enable_async_dispatch", True)` after it and before
-the first computation.
+It also sets two of JAX's CPU defaults for small programs with loops, such as a batch-1
+shield decision (measured in docs/shield.md), both read when JAX's CPU backend starts, so
+they apply when `mamps` is imported before the first computation:
+
+- CPU async dispatch off: handing each small call to a worker thread costs tens of
+  microseconds. `MAMPS_ASYNC_DISPATCH=1` before the import keeps JAX's default (or
+  `jax.config.update("jax_cpu_enable_async_dispatch", True)` after it, before the first
+  computation).
+- XLA's small-while-loop threshold raised from 1 KiB to SMALL_LOOP_BYTES: XLA compiles a
+  while loop whose one iteration touches fewer bytes into one function instead of running
+  its body kernel by kernel, which makes the shield's backup rollouts at N <= 16 about 1.2x
+  faster; big loops (training, batched evaluation) are not touched. `MAMPS_SMALL_LOOP_BYTES`
+  before the import sets another threshold, `MAMPS_SMALL_LOOP_BYTES=0` keeps XLA's. It is
+  appended to `XLA_FLAGS`, and left alone where `XLA_FLAGS` already sets
+  `--xla_backend_extra_options`.
 """
 
 from __future__ import annotations
@@ -18,9 +27,22 @@ import importlib
 import os
 from typing import TYPE_CHECKING, Any
 
+SMALL_LOOP_BYTES = 65536
+"""XLA's small-while-loop threshold (bytes per iteration) that `import mamps` sets."""
 
-def _synchronous_cpu_dispatch() -> None:
-    """Run CPU computations on the calling thread unless the user chose otherwise."""
+
+def _cpu_defaults() -> None:
+    """Synchronous CPU dispatch and small loops in one function, unless the user chose."""
+    bytes_ = os.environ.get("MAMPS_SMALL_LOOP_BYTES", "").strip() or str(SMALL_LOOP_BYTES)
+    if not bytes_.isdigit():
+        raise ValueError(
+            f"MAMPS_SMALL_LOOP_BYTES={bytes_!r} is invalid: it must be a whole number of "
+            "bytes (0 keeps XLA's threshold)."
+        )
+    flags = os.environ.get("XLA_FLAGS", "")
+    if int(bytes_) > 0 and "xla_backend_extra_options" not in flags:
+        option = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={bytes_}"
+        os.environ["XLA_FLAGS"] = f"{flags} {option}".strip()  # read when XLA first compiles
     if os.environ.get("MAMPS_ASYNC_DISPATCH", "") not in ("", "0"):
         return
     import jax
@@ -28,7 +50,7 @@ def _synchronous_cpu_dispatch() -> None:
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # read when the backend starts
 
 
-_synchronous_cpu_dispatch()
+_cpu_defaults()
 
 from mamps.cars import CarState, CarWorld  # noqa: E402
 from mamps.shield import Shield, ShieldInfo, check_system, is_recoverable  # noqa: E402

@@ -11,7 +11,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, ParamSpec, TypeVar
 
 import equinox as eqx
 import jax
@@ -22,6 +22,8 @@ from jax import Array
 from mamps.geometry import pairwise, segment_within, within
 
 F32 = jnp.float32
+P = ParamSpec("P")
+R = TypeVar("R")
 BROAD_PHASE_MIN_AGENTS = 64
 """Agents from which `broad_phase="auto"` turns the braking broad phase on."""
 PLACEMENT_TRIES = 256
@@ -82,6 +84,37 @@ class CarState(eqx.Module):
     def headings(self) -> Array:
         """(..., N) agent headings in radians."""
         return self.agents[..., 3]
+
+
+EAGER_PROGRAMS = 256
+"""Compiled programs kept by the car world's eager calls (see `_compiled_when_eager`)."""
+
+
+def _compiled_when_eager(method: Callable[P, R]) -> Callable[P, R]:
+    """`method` as one compiled program when called outside a trace; itself inside one.
+
+    Called op by op, a world method dispatches dozens of tiny XLA operations (a README loop
+    iteration with eager `observe`, `step` and `safe` took about 25 ms; jitted, about 0.4 ms).
+    Inside `jit`, `vmap`, `grad` or `scan` its arguments are tracers and it runs as written,
+    so traced programs are unchanged. Eagerly the program is compiled once per world
+    configuration, method and argument shapes (the world is hashable and its methods
+    depend on its fields alone), and kept in a cache of EAGER_PROGRAMS entries.
+    """
+
+    @functools.wraps(method)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs))):
+            return method(*args, **kwargs)
+        world, *rest = args
+        program: Callable[..., R] = _eager_program(world, method)
+        return program(*rest, **kwargs)
+
+    return wrapper
+
+
+@functools.lru_cache(maxsize=EAGER_PROGRAMS)
+def _eager_program(world: object, method: Callable[..., R]) -> Callable[..., R]:
+    return jax.jit(functools.partial(method, world))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,6 +374,7 @@ class CarWorld:
             invalid_action=jnp.zeros(n, bool),
         )
 
+    @_compiled_when_eager
     def reset(self, key: Array) -> CarState:
         """A random stable start: everyone at rest, nothing overlapping, goals clear of obstacles.
 
@@ -396,6 +430,7 @@ class CarWorld:
 
     # ----------------------------------------------------------------------------- dynamics
 
+    @_compiled_when_eager
     def step(self, state: CarState, actions: Array, disturbance: Array | None = None) -> CarState:
         """One Euler step of the kinematic bicycle; actions (N, 2) are [accel, steer].
 
@@ -539,6 +574,7 @@ class CarWorld:
     def _brake(self) -> Array:
         return jnp.asarray([-self.max_accel, 0.0], F32)
 
+    @_compiled_when_eager
     def backup(self, state: CarState) -> Array:
         """The backup policy's actions (N, 2), a function of the state alone.
 
@@ -727,6 +763,7 @@ class CarWorld:
         dx, dy = pairwise(p, jnp.concatenate([p, state.obstacles]))
         return within(dx, dy, limit) & mask
 
+    @_compiled_when_eager
     def safe(self, state: CarState) -> Array:
         """bool[N]: agent i is clear of every robot and obstacle at this state (X_safe^i).
 
@@ -736,6 +773,7 @@ class CarWorld:
         """
         return ~jnp.any(self._contacts(state), axis=1)
 
+    @_compiled_when_eager
     def safe_step(self, state: CarState, next_state: CarState) -> Array:
         """bool[N]: agent i is safe on the transition from state to next_state.
 
@@ -818,6 +856,7 @@ class CarWorld:
         clear_ahead = ~jnp.any(possible, axis=1)
         return jnp.where(jnp.any(nominal, axis=1), sure_n & ~jnp.any(rivals, axis=1), clear_ahead)
 
+    @_compiled_when_eager
     def stable(self, state: CarState) -> Array:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""
         return (state.speeds == 0) & self.safe(state)
@@ -856,6 +895,7 @@ class CarWorld:
             return self.backup_policy == "brake" and self.n_agents >= BROAD_PHASE_MIN_AGENTS
         return self.broad_phase == "on"
 
+    @_compiled_when_eager
     def reached(self, state: CarState) -> Array:
         """bool[N]: d(p_i, g_i) <= r_robot + r_goal."""
         d_sq = jnp.sum((state.positions - state.goals) ** 2, axis=-1)
@@ -867,6 +907,7 @@ class CarWorld:
 
     # ----------------------------------------------------------------------------- learning
 
+    @_compiled_when_eager
     def observe(self, state: CarState) -> Array:
         """(N, obs_dim) egocentric per-agent features (MPE's, relative to the agent).
 
@@ -906,6 +947,7 @@ class CarWorld:
             axis=-1,
         )
 
+    @_compiled_when_eager
     def reward(self, state: CarState, actions: Array, next_state: CarState) -> Array:
         """(N,) per-agent reward at next_state: r_goal + lambda r_bonus + lambda' r_safe.
 
