@@ -14,11 +14,14 @@ p99 over `--calls` calls after a warm-up.
 
 Two paths are reported. The synchronous path: this process sets
 `jax_cpu_enable_async_dispatch=False` itself (every row but the README's). The README path:
-a fresh child interpreter that sets no JAX flag, only `import mamps` (which turns async
-dispatch off unless `MAMPS_ASYNC_DISPATCH=1`), runs the README's "Shielding any policy" loop
-verbatim (the full-throttle policy, 300 steps per episode, eager `world.step`) and times each
-`shield(state, proposed)` call, then times the benchmark's own states; a second child does
-the same with `MAMPS_ASYNC_DISPATCH=1`, JAX's default dispatch.
+fresh child interpreters that set no JAX flag, only `import mamps` (which turns async
+dispatch off unless `MAMPS_ASYNC_DISPATCH=1` and raises XLA's small-while-loop threshold
+unless `MAMPS_SMALL_LOOP_BYTES=0`), run the README's "Shielding any policy" loop verbatim
+(the full-throttle policy, 300 steps per episode, eager `world.step`) and time each
+`shield(state, proposed)` call and, before it, a trivial jitted call of the same arguments
+(the floor), then time the benchmark's own states. Children with `MAMPS_SMALL_LOOP_BYTES=0`
+(XLA's threshold) and `MAMPS_ASYNC_DISPATCH=1` (JAX's dispatch) alternate with the defaults
+`--readme-runs` times; each row is the median of the runs' medians.
 
 The shield's fast paths (`CarWorld.backup_step`, the fused backup step, and
 `CarWorld.recovers_within`, the early decision; docs/shield.md) are compared with the same
@@ -40,6 +43,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -206,30 +210,51 @@ class Table:
             print("| " + " | ".join(row) + " |")
 
 
-def readme_loop(episodes: int) -> np.ndarray:
+def readme_loop(episodes: int) -> tuple[np.ndarray, np.ndarray]:
     """The README's "Shielding any policy" loop; the time of each shield decision (us).
 
     The loop is the README's, line for line (a few episodes with keys 0, 1, ...), except that
     the policy's proposal is computed before the timed call and the call is waited for.
+    Before each decision a trivial jitted function of the same arguments, returning outputs
+    of the same shapes, is timed too: the floor of any call here (second array).
     """
     world = mamps.CarWorld(n_agents=4, n_obstacles=4)
     shield = jax.jit(mamps.Shield(world, method="mamps"))
 
+    @jax.jit
+    def trivial(state: CarState, proposed: jax.Array) -> tuple[jax.Array, mamps.ShieldInfo]:
+        flags = state.invalid_action
+        return proposed + 1, mamps.ShieldInfo(
+            use_learned=flags, recoverable=~flags, certified=state.t >= 0, iterations=state.t
+        )
+
     def my_policy(obs: jax.Array) -> jax.Array:
         return jnp.tile(jnp.array([1.0, 0.3]), (obs.shape[0], 1))
 
-    times = []
+    times, floor = [], []
     for episode in range(episodes):
         state = world.reset(jax.random.key(episode))
         for _ in range(300):
             proposed = my_policy(world.observe(state))
             t0 = time.perf_counter()
+            jax.block_until_ready(trivial(state, proposed))
+            t1 = time.perf_counter()
             actions, info = shield(state, proposed)
             jax.block_until_ready((actions, info))
-            times.append(time.perf_counter() - t0)
+            floor.append(t1 - t0)
+            times.append(time.perf_counter() - t1)
             state = world.step(state, actions)
             assert world.safe(state).all() and info.certified
-    return np.asarray(times[1:]) * 1e6  # the first call compiles
+    return np.asarray(times[1:]) * 1e6, np.asarray(floor[1:]) * 1e6  # the first compiles
+
+
+README_PATHS: dict[str, dict[str, str]] = {
+    "`import mamps` defaults": {},
+    "MAMPS_SMALL_LOOP_BYTES=0": {"MAMPS_SMALL_LOOP_BYTES": "0"},
+    "MAMPS_ASYNC_DISPATCH=1": {"MAMPS_ASYNC_DISPATCH": "1"},
+}
+"""The README child's environments: mamps's defaults, XLA's small-loop threshold, JAX's
+default (asynchronous) dispatch."""
 
 
 def readme_loop_states(world: CarWorld, episodes: int) -> tuple[CarState, jax.Array]:
@@ -249,41 +274,45 @@ def readme_loop_states(world: CarWorld, episodes: int) -> tuple[CarState, jax.Ar
     return states, jnp.broadcast_to(proposed, (len(states.t), *proposed.shape))
 
 
-def readme_child(calls: int, async_dispatch: bool) -> dict[str, dict[str, float]]:
-    """The README path in a fresh interpreter: only `import mamps`'s settings."""
-    env = {k: v for k, v in os.environ.items() if k != "MAMPS_ASYNC_DISPATCH"}
-    if async_dispatch:
-        env["MAMPS_ASYNC_DISPATCH"] = "1"
+def readme_child(calls: int, path: str, loop_only: bool) -> dict[str, Any]:
+    """The README path in a fresh interpreter: only `import mamps`'s settings (and `path`'s)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAMPS_")}
+    env.pop("XLA_FLAGS", None)
+    env.update(README_PATHS[path])
+    command = [sys.executable, __file__, "--readme-child", "--calls", str(calls)]
     out = subprocess.run(
-        [sys.executable, __file__, "--readme-child", "--calls", str(calls)],
+        command + (["--loop-only"] if loop_only else []),
         check=True,
         capture_output=True,
         text=True,
         env=env,
     )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
 
 
-def run_readme_child(calls: int) -> None:
-    """Child process: the README loop and the benchmark states, as JSON on stdout."""
-    us = readme_loop(episodes=3)
-    world4 = CarWorld(n_agents=4, n_obstacles=4)
-    readme_states, readme_proposed = readme_loop_states(world4, episodes=3)
-    replayed = interleaved_latency(
-        {"fast": Shield(world4, "mamps"), "plain": Shield(plain(world4), "mamps")},
-        readme_states,
-        readme_proposed,
-        calls,
-    )
-    fast_med, slow_med = replayed["fast"][0], replayed["plain"][0]
-    states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
-    med, p99 = decision_latency(Shield(world4, "mamps"), states4, proposed4, calls)
-    result = {
+def run_readme_child(calls: int, loop_only: bool) -> None:
+    """Child process: the README loop (and the benchmark states), as JSON on stdout."""
+    us, floor = readme_loop(episodes=3)
+    result: dict[str, Any] = {
         "async": bool(jax.config.values["jax_cpu_enable_async_dispatch"]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "readme": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))},
-        "readme_replayed": {"fast": fast_med, "plain": slow_med},
-        "states": {"median": med, "p99": p99},
+        "floor": float(np.median(floor)),
     }
+    if not loop_only:
+        world4 = CarWorld(n_agents=4, n_obstacles=4)
+        readme_states, readme_proposed = readme_loop_states(world4, episodes=3)
+        replayed = interleaved_latency(
+            {"fast": Shield(world4, "mamps"), "plain": Shield(plain(world4), "mamps")},
+            readme_states,
+            readme_proposed,
+            calls,
+        )
+        states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
+        med, p99 = decision_latency(Shield(world4, "mamps"), states4, proposed4, calls)
+        result["readme_replayed"] = {"fast": replayed["fast"][0], "plain": replayed["plain"][0]}
+        result["states"] = {"median": med, "p99": p99}
     print(json.dumps(result))
 
 
@@ -291,10 +320,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--calls", type=int, default=5000, help="timed calls per latency row")
     parser.add_argument("--quick", action="store_true", help="skip N=64 and exact at N=8")
+    parser.add_argument("--readme-runs", type=int, default=3,
+                        help="fresh interpreters per README-loop environment")  # fmt: skip
     parser.add_argument("--readme-child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--loop-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.readme_child:  # the README path: no JAX flag set here
-        run_readme_child(args.calls)
+        run_readme_child(args.calls, args.loop_only)
         return
     # The synchronous path, whatever `import mamps` did. Read when the CPU backend starts,
     # so before any computation.
@@ -317,18 +349,33 @@ def main() -> None:
     note = f"{np_med / med:.0f}x faster; targets <= 50 us, >= 100x"
     table.add("mamps N=4 M=4, batch 1, median / p99 (us)", f"{med:.1f} / {p99:.1f}",
               f"{np_med:.0f} (median)", note)  # fmt: skip
-    for async_dispatch in (False, True):
-        child = readme_child(args.calls, async_dispatch)
-        how = "MAMPS_ASYNC_DISPATCH=1" if async_dispatch else "`import mamps` defaults"
-        assert child["async"] == async_dispatch
-        table.add(f"README loop, fresh interpreter, {how} (us)",
-                  f"{child['readme']['median']:.1f} / {child['readme']['p99']:.1f}", "",
-                  "target <= 50 us" if not async_dispatch else "")  # fmt: skip
-        table.add(f"these states, fresh interpreter, {how} (us)",
-                  f"{child['states']['median']:.1f} / {child['states']['p99']:.1f}")  # fmt: skip
-        fast, slow = child["readme_replayed"]["fast"], child["readme_replayed"]["plain"]
+    # The README path: fresh interpreters, alternating the environments `--readme-runs` times
+    # (the shared machine drifts; each run's median is one sample).
+    runs: dict[str, list[dict[str, Any]]] = {path: [] for path in README_PATHS}
+    for run in range(args.readme_runs):
+        for path in README_PATHS:
+            runs[path].append(readme_child(args.calls, path, loop_only=run > 0))
+    base = float(np.median([r["readme"]["median"] for r in runs["`import mamps` defaults"]]))
+    for path, results in runs.items():
+        first = results[0]
+        assert first["async"] == (path == "MAMPS_ASYNC_DISPATCH=1"), first
+        loop = float(np.median([r["readme"]["median"] for r in results]))
+        p99 = float(np.median([r["readme"]["p99"] for r in results]))
+        floor = float(np.median([r["floor"] for r in results]))
+        note = (
+            f"target <= 50 us; median of {len(results)} interpreters"
+            if not README_PATHS[path]
+            else f"{loop / base:.2f}x the defaults' time"
+        )
+        table.add(f"README loop, fresh interpreter, {path} (us)", f"{loop:.1f} / {p99:.1f}", "",
+                  note)  # fmt: skip
+        table.add(f"a trivial jitted call of the same arguments there, {path} (us)",
+                  f"{floor:.1f}", "", "the floor of any call in that loop")  # fmt: skip
+        table.add(f"these states, fresh interpreter, {path} (us)",
+                  f"{first['states']['median']:.1f} / {first['states']['p99']:.1f}")  # fmt: skip
+        fast, slow = first["readme_replayed"]["fast"], first["readme_replayed"]["plain"]
         note = f"without the fast paths {slow:.1f} ({slow / fast:.2f}x)"
-        table.add(f"README loop's states replayed, fresh interpreter, {how} (us)",
+        table.add(f"README loop's states replayed, fresh interpreter, {path} (us)",
                   f"{fast:.1f}", "", note)  # fmt: skip
     plain4 = plain(world4)
     same = check_parity_with(plain4, world4, states4, proposed4)
