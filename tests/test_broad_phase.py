@@ -104,6 +104,7 @@ def assert_same(a: Decisions, b: Decisions) -> None:
         np.testing.assert_array_equal(a[f], b[f], err_msg=f)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
 @pytest.mark.parametrize("n", sorted(STATES))
 def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety: str) -> None:
@@ -116,6 +117,7 @@ def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety:
     assert (fast["iterations"] >= 2).mean() > 0.2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
 def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety: str) -> None:
     """NaN and infinite proposals (the shield simulates the backup for those agents and
@@ -147,6 +149,7 @@ def stopping(w: CarWorld, start: CarState) -> braking.Tracks:
     return braking.trajectories(w, start, w.backup(start), w.recovery_horizon)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
 def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
     """Cars at rest and cars braking into each other, a float32 ulp inside and outside the
@@ -182,6 +185,7 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
     assert fast["complete"].all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
 def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> None:
     states, proposed = crowded_states(64, STATES[64])
@@ -192,6 +196,7 @@ def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> 
     assert_same(fast, slow)
 
 
+@pytest.mark.slow
 def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
     """Every car fast and crowded: the wide rows overflow; decisions stay exact."""
     w = world(64)
@@ -202,6 +207,7 @@ def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
     assert_same(fast, slow)
 
 
+@pytest.mark.slow
 @settings(max_examples=4, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), hostility=st.floats(0.0, 1.0))
 def test_theorem_1_with_the_broad_phase_at_64_cars(seed: int, hostility: float) -> None:
@@ -244,7 +250,7 @@ def sweep(lo: jax.Array, hi: jax.Array, gap: jax.Array, window: int, wide: int, 
 
 
 @pytest.mark.parametrize("short", [0.0, 1.0])
-@pytest.mark.parametrize("window", [4, 16])
+@pytest.mark.parametrize("window", [4, pytest.param(16, marks=pytest.mark.slow)])
 def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float) -> None:
     """Points, small and tall boxes, a crowd, spread along x and y: the exact set of pairs,
     none twice (a short window or no short height sends boxes to the wide rows)."""
@@ -283,6 +289,7 @@ def test_broad_phase_configuration_errors() -> None:
     assert not CarWorld(backup_policy="brake").uses_broad_phase
 
 
+@pytest.mark.slow
 def test_check_system_compares_the_broad_phase_with_the_generic_rollout() -> None:
     w = world(64)
     states, _ = crowded_states(64, STATES[64])

@@ -116,6 +116,7 @@ def test_a_refused_input_is_one_line_and_status_2(capsys, tmp_path, monkeypatch,
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_a_corrupted_checkpoint_is_refused_in_one_line(capsys, tmp_path, policy_file):
     broken = tmp_path / "broken.eqx"
     data = policy_file.read_bytes()
@@ -211,6 +212,7 @@ def test_every_trainer_field_is_a_flag_with_the_preset_as_default(capsys):
     assert parse([*base, "--total-steps", "64"]).trainer.config().total_steps == 64
 
 
+@pytest.mark.slow
 def test_evaluate_flags_reach_the_world_and_every_record(tmp_path):
     paths = {name: tmp_path / f"out.{name}" for name in ("json", "csv")}
     main(
@@ -331,6 +333,7 @@ def _flags_after_import(env: dict[str, str]) -> str:
     return done.stdout.strip() or done.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_import_mamps_sets_the_small_loop_threshold_unless_told_otherwise():
     from mamps import SMALL_LOOP_BYTES
 

@@ -20,6 +20,7 @@ from mamps.experiments import (
     evaluate_setting,
     markdown_table,
     parse_methods,
+    parse_settings,
     reproduce_command,
     write_csv,
 )
@@ -218,6 +219,7 @@ def adversarial_runs():
     return world, evaluate_setting(world, "adversarial", ["none", "mamps"], 16, 0, latency=False)
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("adversarial_runs")
 def test_adversarial_collides_unshielded_but_not_under_mamps(adversarial_runs):
     _, (summary, _, _) = adversarial_runs
@@ -364,8 +366,11 @@ def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backu
 
 @pytest.mark.slow
 def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
+    # Two of the four settings (the loop over settings is the same code for any number; the
+    # default is all four, checked below) keep this test's compile time down.
     out = tmp_path / "results"
-    reproduce_command(ReproduceCommand(episodes=2, out=out, methods="none,mamps"))
+    cmd = ReproduceCommand(episodes=2, out=out, methods="none,mamps", settings="3A4O,4a3o")
+    reproduce_command(cmd)
     names = {p.name for p in out.iterdir()}
     expected = {
         "results.json",
@@ -374,15 +379,19 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
         "fig4_safety_goal.png",
         "fig3_training_curves.png",
         "fig2_naive_vs_mamps.png",
-        "episode_4a4o_maddpg.gif",  # the paper's rows: MADDPG, MADDPG+MAMPS (brake)
-        "episode_4a4o_maddpg_mamps.gif",
-        "episode_4a4o_maddpg_mamps_swerve.gif",  # the liveness rows
-        "episode_4a4o_shield_trained.gif",
-        "episode_4a4o_shield_trained_mamps_swerve.gif",
+        "episode_4a3o_maddpg.gif",  # the paper's rows: MADDPG, MADDPG+MAMPS (brake)
+        "episode_4a3o_maddpg_mamps.gif",
+        "episode_4a3o_maddpg_mamps_swerve.gif",  # the liveness rows
+        "episode_4a3o_shield_trained.gif",
+        "episode_4a3o_shield_trained_mamps_swerve.gif",
     }
     assert expected <= names
+    assert "--settings 3A4O,4A3O" in (out / "results.md").read_text()
+    assert parse_settings(ReproduceCommand().settings) == ((3, 3), (3, 4), (4, 3), (4, 4))
+    with pytest.raises(ValueError, match=r"--settings '5A5O': unknown setting 5A5O; choose from"):
+        parse_settings("5A5O")
     rows = json.loads((out / "results.json").read_text())["rows"]
-    settings = ((3, 3), (3, 4), (4, 3), (4, 4))
+    settings = ((3, 4), (4, 3))
     arms = {
         ("maddpg", "none", "brake"),
         ("maddpg", "mamps", "brake"),

@@ -25,6 +25,7 @@ def load(name: str):  # type: ignore[no-untyped-def]
     return module
 
 
+@pytest.mark.slow
 def test_custom_system_example_is_shielded_and_unshielded_collides(capsys) -> None:
     example = load("custom_system")
     results = example.main(["--episodes", "8", "--steps", "120", "--agents", "5"])

@@ -151,6 +151,7 @@ SETTINGS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("safety", "backup", "n", "m", "methods"), SETTINGS)
 def test_fast_paths_decide_as_the_plain_rollout_on_mid_episode_states(
     safety: str, backup: str, n: int, m: int, methods: tuple[str, ...]
@@ -170,6 +171,7 @@ def test_fast_paths_decide_as_the_plain_rollout_on_mid_episode_states(
             assert 0.0 < np.mean(out["certified"]) < 1.0
 
 
+@pytest.mark.slow
 def test_the_early_decision_ends_rollouts_sooner_on_the_readme_loop() -> None:
     world = CarWorld(n_agents=4, n_obstacles=4)
     states, proposed = episode_states(world, "readme", episodes=2, every=5, seed=0)
@@ -193,6 +195,7 @@ def test_the_early_decision_ends_rollouts_sooner_on_the_readme_loop() -> None:
 # ----------------------------------------------------------------------------- the swerve
 
 
+@pytest.mark.slow
 def test_the_swerve_by_one_reduction_steers_as_the_min_reductions() -> None:
     world = CarWorld(n_agents=4, n_obstacles=4)
     reference = plain(world)
@@ -220,6 +223,7 @@ def test_the_swerve_by_one_reduction_steers_as_the_min_reductions() -> None:
     )
 
 
+@pytest.mark.slow
 def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
     world = CarWorld(n_agents=4, n_obstacles=4)
     state = jax.tree.map(lambda x: x[0], crowded_states(world, 1, seed=4)[0])
@@ -235,6 +239,7 @@ def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
 # ----------------------------------------------------------------------------- backup_step
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backup", ["swerve", "brake"])
 def test_backup_step_is_step_of_the_backup_bit_for_bit(backup: str) -> None:
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
@@ -306,6 +311,7 @@ def two_bodies(world: CarWorld, v: float, gap: np.ndarray, angle: float) -> CarS
     return state_of(world, agents, obstacles)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backup", ["swerve", "brake"])
 def test_early_decision_at_its_edge_is_sound_and_decides_as_the_full_rollout(backup: str) -> None:
     """States a few float32 ulps either side of the rule's threshold distance: where the rule
@@ -348,6 +354,7 @@ def test_early_decision_at_its_edge_is_sound_and_decides_as_the_full_rollout(bac
     assert_same_decisions(world, "mamps", states, proposed)
 
 
+@pytest.mark.slow
 def test_early_decision_respects_short_horizons() -> None:
     """A lone car that could never stop within a short horizon is never decided early."""
     world = CarWorld(n_agents=1, n_obstacles=1)
@@ -381,6 +388,7 @@ def test_early_decision_is_false_for_non_finite_states_and_disturbed_worlds() ->
     assert not np.asarray(disturbed.recovers_within(state_of(disturbed, base, z), steps)).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backup", ["swerve", "brake"])
 def test_check_system_compares_the_fast_paths(backup: str) -> None:
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]

@@ -145,6 +145,7 @@ def _check(r: Rollout, shield: Any) -> dict[str, np.ndarray]:
     return want
 
 
+@pytest.mark.slow
 def test_unshielded_env_steps_as_the_world_under_vmap_and_scan(unshielded: Rollout) -> None:
     _check(unshielded, None)
     assert set(unshielded.infos) == {"reached", "safe", "invalid_action"} | {
@@ -155,6 +156,7 @@ def test_unshielded_env_steps_as_the_world_under_vmap_and_scan(unshielded: Rollo
     assert not unshielded.infos["safe"].all()  # the reckless policy collides on its own
 
 
+@pytest.mark.slow
 def test_shielded_env_steps_as_shielded_step(shielded: Rollout) -> None:
     want = _check(shielded, Shield(shielded.world, "mamps"))
     infos = _flat(shielded.infos)
@@ -189,6 +191,7 @@ def test_same_key_same_rollout(shielded: Rollout) -> None:
     assert not np.array_equal(other[1], shielded.actions)
 
 
+@pytest.mark.slow
 def test_api_and_spaces(shielded: Rollout) -> None:
     env = shielded.env
     world: CarWorld = env.world
@@ -218,6 +221,7 @@ def test_bad_arguments_raise() -> None:
         jaxmarl_env(wheels=4)
 
 
+@pytest.mark.slow
 def test_importing_the_adapter_does_not_import_jaxmarl() -> None:
     code = (
         "import sys, mamps.interop.jaxmarl as m; m.jaxmarl_env; "

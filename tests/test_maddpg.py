@@ -101,6 +101,7 @@ def np_q(
     return np_mlp(critics, i, x)[:, 0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("share", [True, False])
 def test_critic_loss_matches_numpy_transcription(share):
     world, cfg = tiny_world(3, 1), TrainConfig(**TINY, share_networks=share)
@@ -123,6 +124,7 @@ def test_critic_loss_matches_numpy_transcription(share):
     del k4
 
 
+@pytest.mark.slow
 def test_critic_loss_constant_critic_by_hand():
     # A critic whose output layer is zero with bias c predicts c everywhere, so the loss is
     # sum_i mean_b (c_i - r_i - gamma c_i')^2 with c' the target critic's bias.
@@ -145,6 +147,7 @@ def test_critic_loss_constant_critic_by_hand():
     np.testing.assert_allclose(float(critic_loss(const, y, world, batch)), 11.75, rtol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("share", [True, False])
 def test_actor_loss_replaces_only_own_action(share):
     world, cfg = tiny_world(3, 0), TrainConfig(**TINY, share_networks=share)
@@ -236,6 +239,7 @@ TINY_RUN = "tiny_run"
 """The xdist_group of the tests that share `tiny_run` and its compiled trainer iteration."""
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group(TINY_RUN)
 def test_non_finite_weights_are_flagged():
     # tiny_run's world and config: the same iteration program, compiled once for both
@@ -261,6 +265,7 @@ def tiny_run(tmp_path_factory) -> tuple[Path, CarWorld, TrainConfig]:
     return out, world, cfg
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group(TINY_RUN)
 def test_policy_checkpoint_round_trip_is_bit_identical(tiny_run):
     out, world, cfg = tiny_run
@@ -274,6 +279,7 @@ def test_policy_checkpoint_round_trip_is_bit_identical(tiny_run):
         np.testing.assert_array_equal(np.asarray(direct(o)), np.asarray(loaded(o)))
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group(TINY_RUN)
 def test_train_checkpoint_round_trip(tiny_run, tmp_path):
     out, world, cfg = tiny_run
@@ -342,6 +348,7 @@ def test_unknown_version_is_refused(tiny_run, tmp_path):
         load_policy_file(bad)
 
 
+@pytest.mark.slow
 def test_shipped_policies_load_and_act():
     import mamps
 

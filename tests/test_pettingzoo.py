@@ -200,6 +200,7 @@ def _adversarial_episode(shield: str | None) -> tuple[bool, list[bool], int]:
     return unsafe, certified, interventions
 
 
+@pytest.mark.slow
 def test_shield_stops_an_adversarial_policy_from_colliding() -> None:
     pytest.importorskip("mamps.shield")
     unsafe, _, _ = _adversarial_episode(None)

@@ -242,6 +242,7 @@ def test_slips_inflate_the_clearances():
         assert bool(jnp.all(dataclasses.replace(world, safety="sampled").safe_step(s, s))) == safe
 
 
+@pytest.mark.slow
 def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
     """An obstacle nearly dead ahead, or two at nearly the same distance: with slips that
     could change the swerve's choice the step counts as unsafe; with small slips it does not."""

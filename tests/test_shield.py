@@ -294,6 +294,7 @@ def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcriptio
     assert (eta_swept <= eta_sampled).all() and (eta_swept < eta_sampled).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("n", "safety", "backup"),
     [
@@ -347,6 +348,7 @@ def full_length_check(world: CarWorld, state: CarState, horizon: int) -> jax.Arr
     return rec
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("safety", "backup"), modes_and_backups())
 def test_is_recoverable_early_exit_equals_full_length_and_reference(
     safety: str, backup: str
@@ -793,6 +795,7 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("safety", "backup"), modes_and_backups())
 def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds

@@ -886,6 +886,7 @@ def test_observation_frames() -> None:
 # ----------------------------------------------------------------------------- eager calls
 
 
+@pytest.mark.slow
 def test_eager_calls_run_one_compiled_program_with_the_traced_values() -> None:
     from mamps import cars
 

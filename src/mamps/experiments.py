@@ -96,6 +96,8 @@ class ReproduceCommand:
     """Replace a non-empty output folder."""
     liveness: bool = True
     """Add the swerve-backup and shield-trained rows."""
+    settings: str = ",".join(f"{a}A{o}O" for a, o in SETTINGS)
+    """Comma-separated settings to run, of the paper's four (e.g. 4A4O)."""
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
@@ -108,6 +110,17 @@ def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
         what = f"unknown method {', '.join(bad)}" if bad else "no method"
         raise ValueError(f"--methods {given!r}: {what}; choose from {', '.join(METHODS)}.")
     return tuple(names)
+
+
+def parse_settings(settings: str) -> tuple[tuple[int, int], ...]:
+    """Settings (agents, obstacles) from '3A3O,4A4O', each one of the paper's four."""
+    known = {f"{a}A{o}O": (a, o) for a, o in SETTINGS}
+    names = [name.strip().upper() for name in settings.split(",") if name.strip()]
+    bad = [name for name in names if name not in known]
+    if bad or not names:
+        what = f"unknown setting {', '.join(bad)}" if bad else "no setting"
+        raise ValueError(f"--settings {settings!r}: {what}; choose from {', '.join(known)}.")
+    return tuple(dict.fromkeys(known[name] for name in names))
 
 
 def _check_episodes(episodes: int) -> None:
@@ -427,6 +440,7 @@ def reproduce_command(cmd: ReproduceCommand) -> Path:
     from mamps import figures
 
     names = parse_methods(cmd.methods)
+    settings = parse_settings(cmd.settings)
     _check_episodes(cmd.episodes)
     episodes, seed, out = cmd.episodes, cmd.seed, Path(cmd.out)
     output_folder(out, cmd.force)
@@ -436,7 +450,7 @@ def reproduce_command(cmd: ReproduceCommand) -> Path:
     per_episode: list[dict[str, Any]] = []
     last_runs: dict[str, tuple[CarWorld, Episode]] = {}
     t0 = time.perf_counter()
-    bar = tqdm(SETTINGS, desc="settings", unit="setting")
+    bar = tqdm(settings, desc="settings", unit="setting")
     for agents, obstacles in bar:
         bar.set_postfix_str(f"{agents}A{obstacles}O")
         for policy, backup, arm_methods in arms:
@@ -453,6 +467,8 @@ def reproduce_command(cmd: ReproduceCommand) -> Path:
     command = f"mamps reproduce --episodes {episodes} --seed {seed}"
     if not cmd.liveness:
         command += " --no-liveness"
+    if settings != SETTINGS:
+        command += f" --settings {','.join(f'{a}A{o}O' for a, o in settings)}"
     (out / "results.md").write_text(
         f"# Results ({episodes} paired episodes per setting, seed {seed})\n\n"
         f"Produced by `{command}` in {time.perf_counter() - t0:.0f} s.\n\n" + table
@@ -460,13 +476,14 @@ def reproduce_command(cmd: ReproduceCommand) -> Path:
     figures.fig4(summary, out / "fig4_safety_goal.png")
     figures.fig3(out / "fig3_training_curves.png")
     figures.fig2(out / "fig2_naive_vs_mamps.png")
-    for label, (world, run) in last_runs.items():
+    for label, (world, run) in last_runs.items():  # the last setting's episodes
+        setting = f"{world.n_agents}A{world.n_obstacles}O"
         figures.episode_gif_from_run(
             world,
             run,
             0,
-            out / f"episode_4a4o_{figures.file_label(label)}.gif",
-            title=f"4A4O, {label}",
+            out / f"episode_{setting.lower()}_{figures.file_label(label)}.gif",
+            title=f"{setting}, {label}",
         )
     print(f"results in {out}/")
     return out
