@@ -104,9 +104,13 @@ def assert_same(a: Decisions, b: Decisions) -> None:
         np.testing.assert_array_equal(a[f], b[f], err_msg=f)
 
 
+CROWDED_64 = pytest.mark.xdist_group("crowded_64")
+"""The tests that share `crowded_states(64, ...)` and the compiled comparisons of world(64)."""
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
-@pytest.mark.parametrize("n", sorted(STATES))
+@pytest.mark.parametrize("n", [16, pytest.param(64, marks=CROWDED_64), 256])
 def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety: str) -> None:
     states, proposed = crowded_states(n, STATES[n])
     fast, slow = comparison(world(n, safety))(states, proposed)
@@ -118,17 +122,17 @@ def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety:
 
 
 @pytest.mark.slow
+@CROWDED_64
 @pytest.mark.parametrize("safety", MODES)
 def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety: str) -> None:
     """NaN and infinite proposals (the shield simulates the backup for those agents and
     reports them irrecoverable where b keeps them learned): same decisions."""
-    states, proposed = crowded_states(64, STATES[64])
-    few = jax.tree.map(lambda x: x[:48], states)
-    broken = np.array(proposed[:48])
+    states, proposed = crowded_states(64, STATES[64])  # all of them: the compiled comparison
+    broken = np.array(proposed)  # of the crowded test serves (the same shapes)
     rng = np.random.default_rng(1)
     broken[rng.random(broken.shape[:2]) < 0.1] = np.nan
     broken[rng.random(broken.shape[:2]) < 0.05, 1] = np.inf
-    fast, slow = comparison(world(64, safety))(few, jnp.asarray(broken))
+    fast, slow = comparison(world(64, safety))(states, jnp.asarray(broken))
     assert_same(fast, slow)
     assert fast["complete"].all()
     assert not fast["use_learned"][np.isnan(broken).any(-1)].any()
@@ -197,12 +201,13 @@ def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> 
 
 
 @pytest.mark.slow
+@CROWDED_64
 def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
     """Every car fast and crowded: the wide rows overflow; decisions stay exact."""
-    w = world(64)
-    starts = jax.vmap(w.reset)(jax.random.split(jax.random.key(3), 16))
+    w, count = world(64), STATES[64]  # the crowded test's shapes: its compiled comparison
+    starts = jax.vmap(w.reset)(jax.random.split(jax.random.key(3), count))
     states = eqx.tree_at(lambda s: s.agents, starts, starts.agents.at[..., 2].set(w.max_speed))
-    fast, slow = comparison(w)(states, jnp.ones((16, 64, 2)))
+    fast, slow = comparison(w)(states, jnp.ones((count, 64, 2)))
     assert not fast["complete"].any()
     assert_same(fast, slow)
 
