@@ -670,25 +670,29 @@ class CarWorld:
         """
         if self.disturbance > 0:
             return jnp.zeros(self.n_agents, bool)
+        reach, stop_steps = self._stopping_bounds(state.speeds)
+        finite = jnp.isfinite(state.headings) & (stop_steps <= steps)
+        return self._discs_clear(state, reach) & finite
+
+    def _discs_clear(self, state: CarState, radius: Array) -> Array:
+        """bool[N]: car i's disc of `radius`_i is clear of every other car's disc and obstacle.
+
+        Clear: farther apart than the clearance, by 1 mm per metre of |x| + |y| + radius of
+        both (float32 rounding over a rollout is below 0.1 mm per metre); a non-finite gap
+        (an infinite or NaN radius or position) is never clear. The rule of both
+        `recovers_within` and `_clear_whatever_it_steers`.
+        """
         _, mask = self._clearances()
         n, m = self.n_agents, self.n_obstacles
-        clear = np.concatenate(
-            [
-                np.full(n, self.agent_clearance, np.float32),
-                np.full(m, self.obstacle_clearance, np.float32),
-            ]
-        )
         p = state.positions
-        reach, stop_steps = self._stopping_bounds(state.speeds)
         objects = jnp.concatenate([p, state.obstacles])
-        reaches = jnp.concatenate([reach, jnp.zeros(m, F32)])
-        size = jnp.sum(jnp.abs(objects), axis=1) + reaches  # (N + M,): |x| + |y| + reach
+        radii = jnp.concatenate([radius, jnp.zeros(m, F32)])
+        size = jnp.sum(jnp.abs(objects), axis=1) + radii  # (N + M,): |x| + |y| + radius
         qx, qy = pairwise(p, objects)
         slack = F32(1e-3) * (1 + size[:n, None] + size[None])
-        gap = reach[:, None] + reaches[None] + clear[None] + slack
+        gap = radius[:, None] + radii[None] + self._clear_lengths()[None] + slack
         apart = (qx * qx + qy * qy >= gap * gap) & jnp.isfinite(gap)  # inf, NaN: not sure
-        finite = jnp.isfinite(state.headings) & (stop_steps <= steps)
-        return jnp.all(apart | ~mask, axis=1) & finite
+        return jnp.all(apart | ~mask, axis=1)
 
     def _stopping_bounds(self, speeds: Array) -> tuple[Array, Array]:
         """Upper bounds (N,) on the path length and on the steps to rest under the backup.
@@ -808,19 +812,8 @@ class CarWorld:
         rounding). The discs of a later state lie within these, so the rule holds on from
         here: where it holds, the swerve's steering need not be determined.
         """
-        _, mask = self._clearances()
-        n, m = self.n_agents, self.n_obstacles
-        p = state.positions
         reach, _ = self._stopping_bounds(state.speeds)
-        radius = reach * F32(1 + self.disturbance) + state.slip
-        objects = jnp.concatenate([p, state.obstacles])
-        radii = jnp.concatenate([radius, jnp.zeros(m, F32)])
-        size = jnp.sum(jnp.abs(objects), axis=1) + radii
-        qx, qy = pairwise(p, objects)
-        slack = F32(1e-3) * (1 + size[:n, None] + size[None])
-        gap = radius[:, None] + radii[None] + self._clear_lengths()[None] + slack
-        apart = qx * qx + qy * qy >= gap * gap
-        return jnp.all(apart | ~mask, axis=1)
+        return self._discs_clear(state, reach * F32(1 + self.disturbance) + state.slip)
 
     def _swerve_determined(self, state: CarState) -> Array:
         """bool[N]: the swerve steers car i alike for every position within the slips.
