@@ -230,22 +230,6 @@ def test_importing_the_adapter_does_not_import_jaxmarl() -> None:
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-@pytest.mark.slow
-def test_ippo_example_smoke(capsys: pytest.CaptureFixture[str]) -> None:
-    path = Path(__file__).resolve().parent.parent / "examples" / "ippo_jaxmarl.py"
-    spec = importlib.util.spec_from_file_location("ippo_jaxmarl", path)
-    assert spec is not None and spec.loader is not None
-    example = importlib.util.module_from_spec(spec)
-    sys.modules["ippo_jaxmarl"] = example  # dataclasses look their module up
-    spec.loader.exec_module(example)
-    args = ["--agents", "2", "--obstacles", "1", "--shield", "none", "--num-envs", "4"]
-    args += ["--num-steps", "16", "--total-steps", "128", "--eval-episodes", "4"]
-    args += ["--episode-steps", "20", "--hidden", "8"]
-    results = example.main(args)
-    assert 0.0 <= results["pr_goal"] <= 1.0 and 0.0 <= results["pr_safe"] <= 1.0
-    assert "Pr(goal)" in capsys.readouterr().out
-
-
 def _ippo_example() -> Any:
     path = Path(__file__).resolve().parent.parent / "examples" / "ippo_jaxmarl.py"
     spec = importlib.util.spec_from_file_location("ippo_jaxmarl", path)
@@ -254,6 +238,17 @@ def _ippo_example() -> Any:
     sys.modules["ippo_jaxmarl"] = example  # dataclasses look their module up
     spec.loader.exec_module(example)
     return example
+
+
+@pytest.mark.slow
+def test_ippo_example_smoke(capsys: pytest.CaptureFixture[str]) -> None:
+    example = _ippo_example()
+    args = ["--agents", "2", "--obstacles", "1", "--shield", "none", "--num-envs", "4"]
+    args += ["--num-steps", "16", "--total-steps", "128", "--eval-episodes", "4"]
+    args += ["--episode-steps", "20", "--hidden", "8"]
+    results = example.main(args)
+    assert 0.0 <= results["pr_goal"] <= 1.0 and 0.0 <= results["pr_safe"] <= 1.0
+    assert "Pr(goal)" in capsys.readouterr().out
 
 
 @pytest.mark.slow
