@@ -104,13 +104,15 @@ def assert_same(a: Decisions, b: Decisions) -> None:
         np.testing.assert_array_equal(a[f], b[f], err_msg=f)
 
 
-CROWDED_64 = pytest.mark.xdist_group("crowded_64")
-"""The tests that share `crowded_states(64, ...)` and the compiled comparisons of world(64)."""
+CROWDED = {n: pytest.mark.xdist_group(f"crowded_{n}") for n in STATES}
+"""Per N, the tests that share `crowded_states(n, ...)` (a program that compiles for about
+10 s) and the compiled comparisons of world(n): one worker runs them, so each compiles once."""
+CROWDED_64 = CROWDED[64]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
-@pytest.mark.parametrize("n", [16, pytest.param(64, marks=CROWDED_64), 256])
+@pytest.mark.parametrize("n", [pytest.param(n, marks=CROWDED[n]) for n in STATES])
 def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety: str) -> None:
     states, proposed = crowded_states(n, STATES[n])
     fast, slow = comparison(world(n, safety))(states, proposed)
@@ -190,6 +192,7 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
 
 
 @pytest.mark.slow
+@CROWDED_64
 @pytest.mark.parametrize("safety", MODES)
 def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> None:
     states, proposed = crowded_states(64, STATES[64])
@@ -249,13 +252,20 @@ def overlapping(lo: np.ndarray, hi: np.ndarray, gap: np.ndarray) -> set[frozense
     return {frozenset((int(a), int(b))) for a, b in zip(*np.nonzero(near), strict=True) if a != b}
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4, 5))
-def sweep(lo: jax.Array, hi: jax.Array, gap: jax.Array, window: int, wide: int, short: float):
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def sweep(lo: jax.Array, hi: jax.Array, gap: jax.Array, window: int, wide: int, short: jax.Array):
+    # `short` (sweep_pairs' short_height) traced: both values below share a compiled program
     return sweep_pairs(lo, hi, gap, lambda a, b: a != b, window, wide, 4000, short)
 
 
 @pytest.mark.parametrize("short", [0.0, 1.0])
-@pytest.mark.parametrize("window", [4, pytest.param(16, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "window",
+    [
+        pytest.param(4, marks=pytest.mark.xdist_group("sweep_4")),
+        pytest.param(16, marks=[pytest.mark.slow, pytest.mark.xdist_group("sweep_16")]),
+    ],
+)
 def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float) -> None:
     """Points, small and tall boxes, a crowd, spread along x and y: the exact set of pairs,
     none twice (a short window or no short height sends boxes to the wide rows)."""
@@ -268,7 +278,8 @@ def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float
     size[:5] = 2.0  # a few tall and wide boxes
     hi = lo + size
     gap = rng.uniform(0.0, 0.1, k).astype(np.float32)
-    got = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 300, short)
+    short_height = jnp.float32(short)
+    got = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 300, short_height)
     assert bool(got.complete)
     n = int(got.count)
     pairs = [
@@ -276,7 +287,7 @@ def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float
     ]
     assert len(pairs) == len(set(pairs))
     assert set(pairs) == overlapping(lo, hi, gap)
-    small = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 2, short)
+    small = sweep(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(gap), window, 2, short_height)
     assert not bool(small.complete)  # five tall boxes do not fit two rows
 
 
@@ -295,6 +306,7 @@ def test_broad_phase_configuration_errors() -> None:
 
 
 @pytest.mark.slow
+@CROWDED_64
 def test_check_system_compares_the_broad_phase_with_the_generic_rollout() -> None:
     w = world(64)
     states, _ = crowded_states(64, STATES[64])

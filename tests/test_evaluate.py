@@ -366,10 +366,11 @@ def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backu
 
 @pytest.mark.slow
 def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
-    # Two of the four settings (the loop over settings is the same code for any number; the
-    # default is all four, checked below) keep this test's compile time down.
+    # One of the four settings (the loop over settings is the same code for any number; the
+    # default is all four and a list is parsed in order, checked below) keeps this test's
+    # compile time down: each setting compiles its own episode programs.
     out = tmp_path / "results"
-    cmd = ReproduceCommand(episodes=2, out=out, methods="none,mamps", settings="3A4O,4a3o")
+    cmd = ReproduceCommand(episodes=2, out=out, methods="none,mamps", settings="4a3o")
     reproduce_command(cmd)
     names = {p.name for p in out.iterdir()}
     expected = {
@@ -386,12 +387,13 @@ def test_reproduce_writes_every_file_and_refuses_to_overwrite(tmp_path):
         "episode_4a3o_shield_trained_mamps_swerve.gif",
     }
     assert expected <= names
-    assert "--settings 3A4O,4A3O" in (out / "results.md").read_text()
+    assert "--settings 4A3O" in (out / "results.md").read_text()
     assert parse_settings(ReproduceCommand().settings) == ((3, 3), (3, 4), (4, 3), (4, 4))
+    assert parse_settings("4a4o, 3A3O") == ((4, 4), (3, 3))
     with pytest.raises(ValueError, match=r"--settings '5A5O': unknown setting 5A5O; choose from"):
         parse_settings("5A5O")
     rows = json.loads((out / "results.json").read_text())["rows"]
-    settings = ((3, 4), (4, 3))
+    settings = ((4, 3),)
     arms = {
         ("maddpg", "none", "brake"),
         ("maddpg", "mamps", "brake"),

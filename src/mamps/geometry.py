@@ -76,7 +76,7 @@ def sweep_pairs(
     window: int,
     wide_capacity: int,
     capacity: int,
-    short_height: float,
+    short_height: float | Array,
 ) -> SweepPairs:
     """Every pair of boxes that come within `gap` of each other, by sort and sweep in strips.
 
