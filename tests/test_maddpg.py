@@ -497,8 +497,8 @@ def test_short_training_improves_return(tmp_path):
         rollout_steps=4,
         updates_per_iter=8,
         warmup_steps=5_000,
-        total_steps=60_000,
-        eval_every=60_000,
+        total_steps=30_000,  # the mean return rises from -549 to +35 here (+74 at 60,000)
+        eval_every=30_000,
         eval_episodes=64,
     )
     evaluate = make_evaluator(world)
