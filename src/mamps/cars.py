@@ -605,13 +605,7 @@ class CarWorld:
         reduction is a slow scalar path on long rows (argmin cost 23x a braking rollout step
         at N = 64). Both give the same steering bit for bit.
         """
-        _, mask = self._clearances()
-        p, th = state.positions, state.headings
-        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))  # (N, N + M): i - j
-        dx, dy = -qx, -qy  # object j relative to car i (exactly j - i), world frame
-        sin, cos = (a[:, None] for a in _sincos(th))
-        ahead = cos * dx + sin * dy
-        left = -sin * dx + cos * dy
+        mask, dx, dy, ahead, left = self._in_car_frames(state)
         candidate = mask & (ahead > 0)
         dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
         k = dist_sq.shape[1]
@@ -638,6 +632,20 @@ class CarWorld:
             any_ahead = jnp.any(candidate, axis=1)
         away = jnp.where(on_left, -F32(self.max_steer), F32(self.max_steer))
         return jnp.where(any_ahead, away, F32(0))
+
+    def _in_car_frames(self, state: CarState) -> tuple[np.ndarray, Array, Array, Array, Array]:
+        """(mask, dx, dy, ahead, left), each (N, N + M): every other object j seen from car i.
+
+        dx, dy: j's centre relative to car i's (exactly j - i) in the world frame; ahead and
+        left: the same in car i's own frame (forward, leftward); mask: j is another car or an
+        obstacle. The geometry of the swerve's steering and of `_swerve_determined`.
+        """
+        _, mask = self._clearances()
+        p, th = state.positions, state.headings
+        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))  # (N, N + M): i - j
+        dx, dy = -qx, -qy
+        sin, cos = (a[:, None] for a in _sincos(th))
+        return mask, dx, dy, cos * dx + sin * dy, -sin * dx + cos * dy
 
     def backup_step(self, state: CarState) -> CarState:
         """`step(state, backup(state))` for the shield's rollouts, the same state bit for bit.
@@ -827,13 +835,8 @@ class CarWorld:
         and surely nearest among every object that may be ahead (`d_in + e_in < d_ik - e_ik`).
         Where the conditions fail, `safe_step` counts the car unsafe (conservative).
         """
-        _, mask = self._clearances()
-        p, th, r = state.positions, state.headings, state.slip
-        qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))
-        dx, dy = -qx, -qy  # object j relative to car i, world frame
-        sin, cos = (a[:, None] for a in _sincos(th))
-        ahead = cos * dx + sin * dy
-        left = -sin * dx + cos * dy
+        mask, dx, dy, ahead, left = self._in_car_frames(state)
+        r = state.slip
         e = r[:, None] + jnp.concatenate([r, jnp.zeros(self.n_obstacles, F32)])[None]
         dist = jnp.sqrt(dx * dx + dy * dy)
         nominal = mask & (ahead > 0)
