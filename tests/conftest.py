@@ -15,14 +15,22 @@ identical to the ones it would compile.
 
 from __future__ import annotations
 
+import logging
 import os
+import re
 import shutil
 import tempfile
+from collections.abc import Iterator
 
 import jax
+import pytest
 from hypothesis import settings
 
 CACHE_ENV = "MAMPS_TEST_JAX_CACHE"
+COMPILE_LOG_ENV = "MAMPS_TEST_COMPILE_LOG"
+"""Where set, each worker appends `test id <TAB> program <TAB> XLA compile seconds` for every
+program it compiles (not cache hits) to `$MAMPS_TEST_COMPILE_LOG.<worker>`: where the suite's
+time goes (see the README's "Not done yet")."""
 KEPT_CACHE_BYTES = 2 * 2**30
 """A kept cache larger than this is emptied when a run starts (JAX's own bound,
 `jax_compilation_cache_max_size`, needs the `filelock` package)."""
@@ -55,6 +63,38 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # of any siz
 # example counts the tests set themselves.
 settings.register_profile("mamps", deadline=None)
 settings.load_profile("mamps")
+
+
+_COMPILED = re.compile(r"Finished XLA compilation of (.*?) in ([0-9.e-]+) sec")
+_current_test = ["(collection)"]
+
+
+class _CompileLog(logging.Handler):
+    def __init__(self, path: str) -> None:
+        super().__init__(logging.DEBUG)
+        self.file = open(path, "a")  # noqa: SIM115 (open for the whole run)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        found = _COMPILED.search(record.getMessage())
+        if found:
+            self.file.write(f"{_current_test[0]}\t{found[1]}\t{found[2]}\n")
+            self.file.flush()
+
+
+if os.environ.get(COMPILE_LOG_ENV):
+    _log = _CompileLog(
+        f"{os.environ[COMPILE_LOG_ENV]}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
+    )
+    for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla"):
+        _logger = logging.getLogger(_name)
+        _logger.setLevel(logging.DEBUG)  # JAX logs every compile at DEBUG (WARNING with
+        _logger.addHandler(_log)  # jax_log_compiles)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    _current_test[0] = item.nodeid
+    yield
 
 
 def pytest_unconfigure(config: object) -> None:
