@@ -20,10 +20,8 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterator
 
 import jax
-import pytest
 from hypothesis import settings
 
 CACHE_ENV = "MAMPS_TEST_JAX_CACHE"
@@ -66,7 +64,6 @@ settings.load_profile("mamps")
 
 
 _COMPILED = re.compile(r"Finished XLA compilation of (.*?) in ([0-9.e-]+) sec")
-_current_test = ["(collection)"]
 
 
 class _CompileLog(logging.Handler):
@@ -77,7 +74,9 @@ class _CompileLog(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         found = _COMPILED.search(record.getMessage())
         if found:
-            self.file.write(f"{_current_test[0]}\t{found[1]}\t{found[2]}\n")
+            # pytest names the running test "<node id> (setup|call|teardown)" in the environment
+            test = os.environ.get("PYTEST_CURRENT_TEST", "(collection)").rsplit(" ", 1)[0]
+            self.file.write(f"{test}\t{found[1]}\t{found[2]}\n")
             self.file.flush()
 
 
@@ -89,12 +88,6 @@ if os.environ.get(COMPILE_LOG_ENV):
         _logger = logging.getLogger(_name)
         _logger.setLevel(logging.DEBUG)  # JAX logs every compile at DEBUG (WARNING with
         _logger.addHandler(_log)  # jax_log_compiles)
-
-
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
-    _current_test[0] = item.nodeid
-    yield
 
 
 def pytest_unconfigure(config: object) -> None:

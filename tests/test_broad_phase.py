@@ -107,7 +107,6 @@ def assert_same(a: Decisions, b: Decisions) -> None:
 CROWDED = {n: pytest.mark.xdist_group(f"crowded_{n}") for n in STATES}
 """Per N, the tests that share `crowded_states(n, ...)` (a program that compiles for about
 10 s) and the compiled comparisons of world(n): one worker runs them, so each compiles once."""
-CROWDED_64 = CROWDED[64]
 
 
 @pytest.mark.slow
@@ -124,7 +123,7 @@ def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety:
 
 
 @pytest.mark.slow
-@CROWDED_64
+@CROWDED[64]
 @pytest.mark.parametrize("safety", MODES)
 def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety: str) -> None:
     """NaN and infinite proposals (the shield simulates the backup for those agents and
@@ -192,7 +191,7 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
 
 
 @pytest.mark.slow
-@CROWDED_64
+@CROWDED[64]
 @pytest.mark.parametrize("safety", MODES)
 def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> None:
     states, proposed = crowded_states(64, STATES[64])
@@ -204,7 +203,7 @@ def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> 
 
 
 @pytest.mark.slow
-@CROWDED_64
+@CROWDED[64]
 def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
     """Every car fast and crowded: the wide rows overflow; decisions stay exact."""
     w, count = world(64), STATES[64]  # the crowded test's shapes: its compiled comparison
@@ -306,7 +305,7 @@ def test_broad_phase_configuration_errors() -> None:
 
 
 @pytest.mark.slow
-@CROWDED_64
+@CROWDED[64]
 def test_check_system_compares_the_broad_phase_with_the_generic_rollout() -> None:
     w = world(64)
     states, _ = crowded_states(64, STATES[64])

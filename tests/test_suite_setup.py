@@ -23,25 +23,28 @@ def _shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.getbasetemp().parent / "xdist-group-probe"
 
 
-def _worker() -> str | None:
-    return os.environ.get("PYTEST_XDIST_WORKER")
+def _worker(request: pytest.FixtureRequest) -> str:
+    """This worker's id; the test is skipped outside `--dist loadgroup` (the Makefile's)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None or not request.config.getoption("loadgroup", False):
+        pytest.skip("not under pytest-xdist's --dist loadgroup (the Makefile's)")
+    return worker
 
 
 @GROUP
-def test_xdist_group_first(tmp_path_factory: pytest.TempPathFactory) -> None:
-    if _worker() is None:
-        pytest.skip("not under pytest-xdist")
-    _shared(tmp_path_factory).write_text(_worker() or "")
+def test_xdist_group_first(
+    tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+) -> None:
+    _shared(tmp_path_factory).write_text(_worker(request))
 
 
 @GROUP
 def test_xdist_group_second_runs_after_the_first_in_the_same_worker(
     tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
 ) -> None:
-    if _worker() is None or not request.config.getoption("loadgroup", False):
-        pytest.skip("not under pytest-xdist's --dist loadgroup (the Makefile's)")
+    worker = _worker(request)
     if not any(item.name == "test_xdist_group_first" for item in request.session.items):
         pytest.skip("the group's first test is not selected")
     probe = _shared(tmp_path_factory)
     assert probe.is_file(), "the group's first test has not run before this one"
-    assert probe.read_text() == _worker(), "the group was split across workers"
+    assert probe.read_text() == worker, "the group was split across workers"
