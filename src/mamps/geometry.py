@@ -142,47 +142,44 @@ def sweep_pairs(
         grids.append((order, s_strip, lo_s, hi_s, gap_s))
     wide = ~covered
 
-    # the windows, one shift at a time: sorted rank r against rank r + w (w = 1 .. W), each a
-    # fused elementwise pass over slices (no (K, W) copies of the boxes)
-    flags, firsts, seconds = [], [], []
+    # the windows: sorted rank r against rank r + w (w = 1 .. W) as one (W, K) pass per grid
+    # (one fused kernel each, and a program whose size does not grow with W: the unrolled
+    # shifts compiled in about 0.4 s each)
+    ahead = index[None] + jnp.arange(1, window + 1, dtype=jnp.int32)[:, None]  # (W, K)
+    flags, seconds = [], []
     for g, (order, s_strip, lo_s, hi_s, gap_s) in enumerate(grids):
         narrow_s, first_strip_s = ~wide[order], strip_of[0][order]
         columns = (order, s_strip, lo_s, hi_s, gap_s, narrow_s, first_strip_s)
-        padded = [
-            jnp.concatenate([c, jnp.broadcast_to(c[-1:], (window, *c.shape[1:]))]) for c in columns
-        ]
-        for w in range(1, window + 1):
-            order_n, strip_n, lo_n, hi_n, gap_n, narrow_n, first_strip_n = (
-                c[w : w + k] for c in padded
-            )
-            ok = (
-                (index + w < k)
-                & (strip_n == s_strip)
-                & narrow_s
-                & narrow_n
-                & overlap(lo_s, hi_s, lo_n, hi_n, gap_s + gap_n)
-                & allowed(order, order_n)
-            )
-            if g == 1:  # listed by the first grid already
-                ok = ok & (first_strip_n != first_strip_s)
-            flags.append(ok)
-            firsts.append(order)
-            seconds.append(order_n)
+        at = jnp.minimum(ahead, k - 1)  # past the end: the last box, masked out below
+        order_n, strip_n, lo_n, hi_n, gap_n, narrow_n, first_strip_n = (c[at] for c in columns)
+        ok = (
+            (ahead < k)
+            & (strip_n == s_strip)
+            & narrow_s
+            & narrow_n
+            & overlap(lo_s, hi_s, lo_n, hi_n, gap_s + gap_n)
+            & allowed(order, order_n)
+        )
+        if g == 1:  # listed by the first grid already
+            ok = ok & (first_strip_n != first_strip_s)
+        flags.append(ok)
+        seconds.append(order_n)
     # slots: a box's offset (a cumsum over the 2K boxes of both grids) plus the rank of the
     # shift among its flagged ones (running sums over the W shifts: XLA's CPU cumsum over all
     # 2K x W flags costs more than the rest of the sweep)
-    ok = jnp.stack(flags).reshape(2, window, k)
-    running = [flags[0].astype(jnp.int32), flags[window].astype(jnp.int32)]
+    ok = jnp.stack(flags)  # (2, W, K)
+    running = ok[:, 0].astype(jnp.int32)
     ranks = [running]
     for w in range(1, window):
-        running = [r + f for r, f in zip(running, (flags[w], flags[window + w]), strict=True)]
+        running = running + ok[:, w]
         ranks.append(running)
-    rank = jnp.stack([jnp.stack(r) for r in ranks], axis=1)  # (2, W, K)
+    rank = jnp.stack(ranks, axis=1)  # (2, W, K)
     per_box = rank[:, -1].ravel()
     before = (jnp.cumsum(per_box, dtype=jnp.int32) - per_box).reshape(2, 1, k)
     slot = before + rank - 1
     target = jnp.where(ok & (slot < capacity), slot, capacity).ravel()  # capacity: dropped
-    first = jnp.zeros(capacity + 1, jnp.int32).at[target].set(jnp.stack(firsts).ravel())
+    firsts = jnp.stack([jnp.broadcast_to(grid[0], (window, k)) for grid in grids])
+    first = jnp.zeros(capacity + 1, jnp.int32).at[target].set(firsts.ravel())
     second = jnp.zeros(capacity + 1, jnp.int32).at[target].set(jnp.stack(seconds).ravel())
     count = jnp.sum(per_box, dtype=jnp.int32)
 
