@@ -232,7 +232,7 @@ def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
         s = _swap(state, agents)
         return jnp.sum(world.step(s, world.backup(s)).agents)
 
-    grad = jax.grad(loss)(state.agents)
+    grad = jax.jit(jax.grad(loss))(state.agents)  # one program, not ~140 eager ones
     assert np.isfinite(np.asarray(grad)).all()
 
 

@@ -18,7 +18,9 @@ they apply when `mamps` is imported before the first computation:
   faster; big loops (training, batched evaluation) are not touched. `MAMPS_SMALL_LOOP_BYTES`
   before the import sets another threshold, `MAMPS_SMALL_LOOP_BYTES=0` keeps XLA's. It is
   appended to `XLA_FLAGS`, and left alone where `XLA_FLAGS` already sets
-  `--xla_backend_extra_options`.
+  `--xla_backend_extra_options`. XLA then compiles those loops differently, and float32
+  results can differ in the last bit from XLA's threshold (an episode then diverges from
+  where they first differ): a seed reproduces an episode bit for bit under one setting.
 """
 
 from __future__ import annotations
