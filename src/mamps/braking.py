@@ -51,6 +51,11 @@ the sweep's strips; taller ones, where there are more than a few, are compared w
 box instead."""
 CONTACT_CHUNK = 16
 """Rollout steps per iteration of the contact test's inner loop."""
+TRAJECTORY_UNROLL = 4
+"""Braking steps unrolled per iteration of the trajectories' inner scan (of CONTACT_CHUNK).
+Against all 16 unrolled (session 9, the same decisions bit for bit): a broad-phase shield
+compiles about 1 s faster (N = 64: 6.0 -> 5.0 s, N = 256: 7.7 -> 6.0 s) and a recovery
+check runs in 0.87x / 0.95x / 1.00x the time at N = 64 / 256 / 1024 (interleaved calls)."""
 PAIR_BLOCK = 128
 """Pairs per iteration of the contact test's outer loop: its cost follows the pairs a state
 has (rounded up to a block), not the capacity of the list."""
@@ -73,10 +78,11 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
 
     The first step is the world's `step`; the `horizon - 1` braking steps after it are its
     formula `_euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 .. horizon), for both
-    variants at once, CONTACT_CHUNK steps per loop iteration (unrolled: a loop iteration
-    costs XLA's CPU backend more than a step), and only until the last car stops: a car at
-    rest stays where it is, bit for bit (x + 0 cos dt == x), so the rest of each row repeats
-    its last position.
+    variants at once, CONTACT_CHUNK steps per loop iteration (TRAJECTORY_UNROLL of them
+    unrolled at a time: a loop iteration costs XLA's CPU backend more than a step, and each
+    unrolled step costs compile time), and only until the last car stops: a car at rest
+    stays where it is, bit for bit (x + 0 cos dt == x), so the rest of each row repeats its
+    last position.
     """
     brake = world.backup(state)
     accel, steer = brake[:, 0], brake[:, 1]
@@ -106,7 +112,7 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
             return (nxt, stop), nxt[..., :2]
 
         steps = jnp.arange(CONTACT_CHUNK, dtype=jnp.int32)
-        (agents, stop), xy = jax.lax.scan(step, (c.agents, c.stop), steps, unroll=True)
+        (agents, stop), xy = jax.lax.scan(step, (c.agents, c.stop), steps, unroll=TRAJECTORY_UNROLL)
         return Loop(
             chunk=c.chunk + 1,
             agents=agents,
