@@ -17,16 +17,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip("jaxmarl")
+from mamps import CarWorld, Shield
+from mamps.baselines import adversarial_policy
+from mamps.episode import shielded_step
+from mamps.interop.jaxmarl import jaxmarl_env
 
-from jaxmarl.environments import spaces  # noqa: E402
-from jaxmarl.environments.multi_agent_env import MultiAgentEnv  # noqa: E402
-from jaxmarl.wrappers.baselines import LogWrapper  # noqa: E402
+if importlib.util.find_spec("jaxmarl") is None:
+    pytest.skip("jaxmarl is not installed", allow_module_level=True)
 
-from mamps import CarWorld, Shield  # noqa: E402
-from mamps.baselines import adversarial_policy  # noqa: E402
-from mamps.episode import shielded_step  # noqa: E402
-from mamps.interop.jaxmarl import jaxmarl_env  # noqa: E402
+pytestmark = pytest.mark.xdist_group("jaxmarl")
+"""One worker runs the module: it alone imports jaxmarl (about 5 s; the tests import it where
+they use it, not at collection) and builds the module's two rollouts."""
 
 N_AGENTS, N_OBSTACLES, EPISODE_STEPS = 3, 2, 60
 ENVS, STEPS = 4, 130  # two auto-resets per environment
@@ -54,6 +55,8 @@ class Rollout:
 def _rollout(shield: str | None) -> Rollout:
     env = jaxmarl_env(N_AGENTS, N_OBSTACLES, shield=shield, episode_steps=EPISODE_STEPS)
     world: CarWorld = env.world
+    from jaxmarl.wrappers.baselines import LogWrapper
+
     logged = LogWrapper(env)
     reckless = adversarial_policy(world)  # full throttle at the nearest car: the shield acts
     nan = np.zeros((STEPS, ENVS, N_AGENTS, 1), bool)
@@ -193,6 +196,9 @@ def test_same_key_same_rollout(shielded: Rollout) -> None:
 
 @pytest.mark.slow
 def test_api_and_spaces(shielded: Rollout) -> None:
+    from jaxmarl.environments import spaces
+    from jaxmarl.environments.multi_agent_env import MultiAgentEnv
+
     env = shielded.env
     world: CarWorld = env.world
     assert isinstance(env, MultiAgentEnv)
