@@ -669,6 +669,28 @@ def test_nan_proposal_gets_the_backup_and_out_of_range_is_simulated_clipped() ->
     assert jnp.isnan(actions[1, 0])  # `none` hands the proposal on unchanged
 
 
+def test_the_readme_loop_executes_only_states_the_shield_certified() -> None:
+    """The README's loop, as written: the shield, the eager `world.step` and a third program
+    (`is_recoverable`) are compiled separately, and XLA may contract a * b + c into an FMA in
+    one and not in another. Every executed next state must still be one the shield certified:
+    recoverable for every agent (Theorem 1's inductive step, across programs)."""
+    world = CarWorld(n_agents=4, n_obstacles=4)
+    decide = jax.jit(Shield(world, method="mamps"))
+    recoverable = jax.jit(lambda s: is_recoverable(world, s))
+    proposed = jnp.tile(jnp.array([1.0, 0.3]), (world.n_agents, 1))  # the README's policy
+    intervened = 0
+    for episode in range(2):
+        state = world.reset(jax.random.key(episode))
+        for _ in range(world.episode_steps):
+            actions, info = decide(state, proposed)
+            state = world.step(state, actions)
+            assert bool(info.certified) and bool(world.safe(state).all())
+            assert bool(recoverable(state).all())
+            intervened += int(not info.use_learned.all())
+    print(f"intervened at {intervened} of {2 * world.episode_steps} steps")
+    assert intervened > 50  # the full-throttle cars need the shield often
+
+
 def test_shield_is_jittable_and_vmappable_over_states() -> None:
     world = CarWorld(n_agents=3)
     sh = Shield(world)
