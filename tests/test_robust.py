@@ -267,6 +267,86 @@ def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
     assert bool(world.safe_step(still, still)[0])  # at rest: its steering moves nothing
 
 
+def edge_states(count: int, seed: int) -> tuple[CarState, np.ndarray]:
+    """`count` states of 3 cars and 3 obstacles built around car 0 (at the origin, random
+    heading) to sit at the swerve's edges: objects a few slips from the line ahead (beside
+    the car), from dead ahead, at nearly equal distances on one side or on both, or
+    anywhere; slips up to 5 cm. Returns the states and car 0's headings."""
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(-np.pi, np.pi, count)
+    slip = rng.uniform(0.0, 0.05, (count, 3)) * (rng.random((count, 3)) < 0.9)
+    scale = rng.uniform(0.0, 2.5, (count, 5)) * slip[:, :1]  # offsets of a few slips
+    kind = rng.integers(0, 4, (count, 5))
+    side = rng.choice([-1.0, 1.0], (count, 5))
+    dist = rng.uniform(0.25, 1.2, (count, 5))
+    twin = rng.random(count) < 0.5  # object 2 at nearly object 1's distance
+    dist[twin, 2] = dist[twin, 1] + rng.normal(0, 1, twin.sum()) * slip[twin, 0]
+    same = rng.random(count) < 0.5  # ... and on the same side
+    side[same, 2] = side[same, 1]
+    ahead = np.where(
+        kind == 0, scale * side, np.where(kind == 1, dist, rng.uniform(-1, 1, (count, 5)) * dist)
+    )
+    left = np.where(kind == 1, scale * side, np.sqrt(np.maximum(dist**2 - ahead**2, 0)) * side)
+    left = np.where(kind == 0, dist * side, left)
+    c, s_ = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    xy = np.stack([c * ahead - s_ * left, s_ * ahead + c * left], -1)  # world frame
+    speeds = rng.uniform(0.0, 3.0, (count, 3))
+    headings = np.concatenate([theta[:, None], rng.uniform(-np.pi, np.pi, (count, 2))], 1)
+    positions = np.concatenate([np.zeros((count, 1, 2)), xy[:, :2]], 1)
+    agents = np.concatenate([positions, speeds[..., None], headings[..., None]], -1)
+    state = CarState(
+        agents=jnp.asarray(agents, jnp.float32),
+        goals=jnp.zeros((count, 3, 2), jnp.float32),
+        obstacles=jnp.asarray(xy[:, 2:], jnp.float32),
+        t=jnp.zeros(count, jnp.int32),
+        invalid_action=jnp.zeros((count, 3), bool),
+        slip=jnp.asarray(slip, jnp.float32),
+    )
+    return state, theta
+
+
+@pytest.mark.slow
+def test_where_the_swerve_is_determined_every_slip_steers_it_alike():
+    """The determinacy rule is sound at its edges: on 4,000 states built to sit at them, for
+    every car it calls determined, the steering at 48 perturbed positions per state (every
+    car moved by up to its slip, among them the full slip along and across car 0's heading,
+    the worst cases of the ahead and side tests) equals the nominal one. And it is not
+    vacuous: it trusts most of these states, and distrusts some."""
+    world = CarWorld(n_agents=3, n_obstacles=3, backup_policy="swerve", disturbance=0.05)
+    states, theta = edge_states(4000, 0)
+    rng = np.random.default_rng(1)
+    along = np.stack([np.cos(theta), np.sin(theta)], -1)  # car 0's heading
+    across = np.stack([-np.sin(theta), np.cos(theta)], -1)
+    moves = []
+    for k in range(48):
+        if k < 16:  # every car along or across car 0's heading, each way
+            basis = (along, across)[k % 2] * (1 if k % 4 < 2 else -1)
+            signs = rng.choice([-1.0, 1.0], (len(theta), 3, 1))
+            signs[:, 0] = 1.0
+            unit = basis[:, None] * signs
+            length = np.ones((len(theta), 3, 1))
+        else:
+            angle = rng.uniform(-np.pi, np.pi, (len(theta), 3))
+            unit = np.stack([np.cos(angle), np.sin(angle)], -1)
+            length = np.sqrt(rng.random((len(theta), 3, 1)))
+        moves.append(unit * length * np.asarray(states.slip)[..., None])
+    steer = jax.jit(jax.vmap(world._swerve_steer))
+    determined = np.asarray(jax.jit(jax.vmap(world._swerve_determined))(states))
+    nominal = np.asarray(steer(states))
+    for move in moves:
+        true = eqx.tree_at(
+            lambda s: (s.agents, s.slip),
+            states,
+            (
+                states.agents.at[..., :2].add(jnp.asarray(move, jnp.float32)),
+                jnp.zeros_like(states.slip),
+            ),
+        )
+        differs = np.asarray(steer(true)) != nominal
+        assert not (differs & determined).any(), np.argwhere(differs & determined)[:5]
+    assert 0.2 < determined.mean() < 0.95, determined.mean()
+
+
 def test_a_slow_car_with_room_to_stop_need_not_know_its_steering():
     """Undetermined steering is fine where the car's stopping disc (whatever it steers,
     slips included) keeps clear of every other disc; a millimetre less room and it is not."""

@@ -830,27 +830,31 @@ class CarWorld:
         cannot change is a disturbed backup rollout the nominal one shifted by the slips (the
         same speeds and headings), so that the slip-inflated checks bound it. Sufficient
         conditions, by 1-Lipschitz margins with e_ij = slip_i + slip_j (slip_i for an
-        obstacle): nothing can be ahead (every `ahead_ij + e_ij <= 0`), or the nearest object
-        ahead n is surely ahead (`ahead_in > e_in`), surely on one side (`|left_in| > e_in`)
-        and surely nearest among every object that may be ahead (`d_in + e_in < d_ik - e_ik`).
-        Where the conditions fail, `safe_step` counts the car unsafe (conservative).
+        obstacle), on the objects that may be ahead (`ahead_ij + e_ij > 0`): there are none
+        (it goes straight), or some object is surely ahead (`ahead_ij > e_ij`) and every
+        object that may be the nearest one ahead (may be ahead, and `d_ij - e_ij <= u_i`, u_i
+        the least `d_ik + e_ik` over the objects surely ahead, a bound on the true nearest
+        distance) lies surely on one and the same side (`left_ij > e_ij` for all of them, or
+        `-left_ij > e_ij` for all): whichever of them is the nearest, the swerve turns away
+        from that side, in the nominal state as in every true one. Each margin only grows
+        as the slips shrink within their discs, so a state of a later rollout, which lies
+        within the tube of an earlier one, passes where the earlier one did. Where the
+        conditions fail, `safe_step` counts the car unsafe (conservative).
         """
         mask, dx, dy, ahead, left = self._in_car_frames(state)
         r = state.slip
-        e = r[:, None] + jnp.concatenate([r, jnp.zeros(self.n_obstacles, F32)])[None]
+        slips = r[:, None] + jnp.concatenate([r, jnp.zeros(self.n_obstacles, F32)])[None]
+        # plus a rounding allowance: the steering's own program may round ahead and left
+        # differently by an ulp or so, which decides where a margin is zero (a car at rest,
+        # an obstacle); scaled with the slips too, so that the margins stay monotone
+        e = slips * F32(1 + 1e-5) + F32(1e-6) * (1 + jnp.abs(dx) + jnp.abs(dy))
         dist = jnp.sqrt(dx * dx + dy * dy)
-        nominal = mask & (ahead > 0)
         possible = mask & (ahead + e > 0)
-        index = jnp.arange(dist.shape[1], dtype=jnp.int32)[None]
-        d_nominal = jnp.where(nominal, dist, jnp.inf)
-        at_min = d_nominal == jnp.min(d_nominal, axis=1, keepdims=True)
-        nearest = jnp.min(jnp.where(at_min, index, dist.shape[1]), axis=1, keepdims=True)
-        is_n = index == nearest
-        reach_n = jnp.sum(jnp.where(is_n, dist + e, F32(0)), axis=1, keepdims=True)
-        sure_n = jnp.any(is_n & (ahead > e) & (jnp.abs(left) > e), axis=1)
-        rivals = possible & ~is_n & (dist - e <= reach_n)
-        clear_ahead = ~jnp.any(possible, axis=1)
-        return jnp.where(jnp.any(nominal, axis=1), sure_n & ~jnp.any(rivals, axis=1), clear_ahead)
+        sure = mask & (ahead > e)
+        bound = jnp.min(jnp.where(sure, dist + e, jnp.inf), axis=1, keepdims=True)
+        nearest = possible & (dist - e <= bound)  # may be the nearest object ahead
+        one_side = jnp.all(~nearest | (left > e), axis=1) | jnp.all(~nearest | (-left > e), axis=1)
+        return jnp.where(jnp.any(possible, axis=1), jnp.any(sure, axis=1) & one_side, True)
 
     @_compiled_when_eager
     def stable(self, state: CarState) -> Array:
