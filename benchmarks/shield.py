@@ -298,6 +298,31 @@ def readme_loop_states(world: CarWorld, episodes: int) -> tuple[CarState, jax.Ar
     return states, jnp.broadcast_to(proposed, (len(states.t), *proposed.shape))
 
 
+def rollout_work(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
+    """What a decision simulates on `states`: checks per decision, and the backup steps of
+    the first check's rollout (every agent learned, from the proposed step's next state)
+    with the early decision and without it (where the work of the decision goes)."""
+    from mamps.shield import _backup_rollout
+    from mamps.system import step_checks
+
+    def first_check(state: CarState, p: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        nxt = world.step(state, p)
+        ok, ok_stable = step_checks(world, state, nxt)
+        early, full = (
+            _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=e).t
+            for e in (True, False)
+        )
+        return Shield(world, "mamps")(state, p)[1].iterations, early, full
+
+    checks, early, full = (np.asarray(a) for a in jax.jit(jax.vmap(first_check))(states, proposed))
+    p10, p50, p90 = np.percentile(early, [10, 50, 90])
+    return (
+        f"{checks.mean():.2f} checks/decision; first check's rollout {early.mean():.0f} steps "
+        f"(p10/p50/p90 {p10:.0f}/{p50:.0f}/{p90:.0f}), {full.mean():.0f} without the early "
+        f"decision, of a horizon of {world.recovery_horizon}"
+    )
+
+
 def readme_child(calls: int, path: str, loop_only: bool) -> dict[str, Any]:
     """The README path in a fresh interpreter: only `import mamps`'s settings (and `path`'s)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAMPS_")}
@@ -414,6 +439,9 @@ def main() -> None:
         note = f"without the fast paths {slow:.1f} ({slow / fast:.2f}x)"
         table.add(f"README loop's states replayed, fresh interpreter, {path} (us)",
                   f"{fast:.1f}", "", note)  # fmt: skip
+    loop_states, loop_proposed = readme_loop_states(world4, episodes=3)
+    table.add("README loop's states: the work of a decision", "", "",
+              rollout_work(world4, loop_states, loop_proposed))  # fmt: skip
     plain4 = plain(world4)
     same = check_parity_with(plain4, world4, states4, proposed4)
     pair = interleaved_latency(

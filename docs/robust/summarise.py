@@ -49,7 +49,7 @@ def guarantee_table() -> str:
 
 
 def price_table() -> tuple[str, dict]:
-    """Pr(goal) against D (D2 = D), and the plotted series."""
+    """Pr(goal) against D (D2 = D) with Pr(safe) and Pr(stuck), and the plotted series."""
     series: dict[tuple[str, str], list[tuple[float, float]]] = {}
     lines = [
         "| D | swerve, adversarial slips | swerve, random | brake, adversarial | brake, random |",
@@ -64,7 +64,10 @@ def price_table() -> tuple[str, dict]:
                     cells.append("-")
                     continue
                 lo, hi = r["pr_goal_ci"]
-                cells.append(f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] (safe {r['pr_safe']:.3f})")
+                cells.append(
+                    f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] "
+                    f"(safe {r['pr_safe']:.3f}, stuck {r['pr_stuck']:.3f})"
+                )
                 series.setdefault((backup, mode), []).append((float(d), r["pr_goal"]))
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines), series
