@@ -114,6 +114,10 @@ def crowded_states(world: CarWorld, count: int, seed: int) -> tuple[CarState, ja
     heading = jax.random.uniform(k4, (count, n), minval=-np.pi, maxval=np.pi)
     agents = states.agents.at[..., 2].set(speed).at[..., 3].set(heading)
     states = _swap(states, agents)
+    if states.steer is not None:  # a committed world's memory: full lock either way, or 0
+        lock = jnp.float32(world.max_steer)
+        memory = jax.random.choice(k3, jnp.stack([lock, -lock, 0.0]), (count, n))
+        states = eqx.tree_at(lambda s: s.steer, states, memory)
     proposed = jax.random.uniform(k5, (count, n, 2), minval=-1.5, maxval=1.5)
     return states, proposed
 
@@ -240,7 +244,7 @@ def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backup", ["swerve", "brake"])
+@pytest.mark.parametrize("backup", ["swerve", "committed", "brake"])
 def test_backup_step_is_step_of_the_backup_bit_for_bit(backup: str) -> None:
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
     states, _ = crowded_states(world, 2000, seed=5)
@@ -389,7 +393,7 @@ def test_early_decision_is_false_for_non_finite_states_and_disturbed_worlds() ->
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backup", ["swerve", "brake"])
+@pytest.mark.parametrize("backup", ["swerve", "committed", "brake"])
 def test_check_system_compares_the_fast_paths(backup: str) -> None:
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
     states, _ = crowded_states(world, 200, seed=6)

@@ -234,10 +234,13 @@ def test_shield_stops_an_adversarial_policy_from_colliding() -> None:
     assert not unsafe and all(certified) and interventions > 0
 
 
-@pytest.mark.parametrize(("backup", "other"), [("brake", "swerve"), ("swerve", "brake")])
+@pytest.mark.parametrize(
+    ("backup", "other"), [("brake", "swerve"), ("swerve", "brake"), ("committed", "swerve")]
+)
 def test_shielded_env_uses_the_worlds_backup(backup: str, other: str) -> None:
     # Every step is the world's step of the shield's output, whose replaced actions are this
-    # world's backup, and not the other backup's (the check can tell the two apart).
+    # world's backup, and not the other backup's (the check can tell the two apart). The
+    # committed backup reads the steering memory, which the env's buffer carries across steps.
     import dataclasses
 
     from mamps.baselines import adversarial_policy
@@ -269,3 +272,5 @@ def test_shielded_env_uses_the_worlds_backup(backup: str, other: str) -> None:
         np.testing.assert_allclose(env.world_state.agents, want, rtol=1e-6, atol=1e-6)
         told_apart += not np.allclose(np.asarray(step(state, executed[other]).agents), want)
     assert intervened_steps > 0 and told_apart > 0
+    if backup == "committed":
+        assert env.world_state.steer is not None

@@ -80,7 +80,9 @@ def moving_states() -> CarState:
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("backup", "disturbance"), [("brake", 0.1), ("swerve", 0.05)], ids=["brake", "swerve"]
+    ("backup", "disturbance"),
+    [("brake", 0.1), ("swerve", 0.05), ("committed", 0.05)],
+    ids=["brake", "swerve", "committed"],
 )
 @pytest.mark.parametrize("mode", ["adversarial", "random"])
 @settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -427,7 +429,7 @@ def test_disturbance_flags_records_and_errors(tmp_path, capsys):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("robust_states")
-@pytest.mark.parametrize("backup", ["brake", "swerve"])
+@pytest.mark.parametrize("backup", ["brake", "swerve", "committed"])
 def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_states):
     """`check_system` on a D > 0 world with slips in its states: stable within safe,
     safe_step implies safe(next), step_checks agreement, and every agent unsafe or stable
@@ -437,4 +439,8 @@ def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_state
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup, disturbance=0.05)
     s = moving_states
     states = with_slip(s, jax.random.uniform(jax.random.key(0), s.slip.shape, maxval=0.02))
+    if backup == "committed":  # a steering memory: full lock either way, or 0
+        lock = jnp.float32(world.max_steer)
+        memory = jax.random.choice(jax.random.key(1), jnp.stack([lock, -lock, 0.0]), s.slip.shape)
+        states = dataclasses.replace(states, steer=memory)
     check_system(world, states)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import functools
 import inspect
 import math
@@ -30,13 +31,25 @@ OBSTACLES = 3
 SLOW = pytest.mark.slow
 
 
-def modes_and_backups(fast: tuple[str, str] = ("swept", "swerve")) -> list:
-    """Every (safety, backup) pair, all but `fast` marked slow (default: the default world)."""
+STATELESS_BACKUPS = tuple(b for b in BACKUP_POLICIES if b != "committed")
+"""The backups the literal transcription has (the committed one's steering memory is not
+transcribed); the committed backup is tested where its own cases are added."""
+
+
+def modes_and_backups(
+    fast: tuple[str, str] = ("swept", "swerve"), extra: tuple[tuple[str, str], ...] = ()
+) -> list:
+    """Every (safety, backup) pair of the stateless backups and the `extra` pairs, all but
+    `fast` marked slow (default: the default world)."""
+    pairs = [(safety, backup) for backup in STATELESS_BACKUPS for safety in MODES]
     return [
         pytest.param(safety, backup, marks=() if (safety, backup) == fast else SLOW)
-        for backup in BACKUP_POLICIES
-        for safety in MODES
+        for safety, backup in [*pairs, *extra]
     ]
+
+
+THEOREM_CASES = [(n, b) for b in STATELESS_BACKUPS for n in (2, 3, 4, 8)] + [(4, "committed")]
+"""(N, backup) of the Theorem 1 episodes (the committed backup at N = 4 only)."""
 
 
 # --------------------------------------------------------------------------- random states
@@ -451,8 +464,7 @@ def episodes(n: int, backup: str) -> Callable:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backup", BACKUP_POLICIES)
-@pytest.mark.parametrize("n", [2, 3, 4, 8])
+@pytest.mark.parametrize(("n", "backup"), THEOREM_CASES)
 @settings(max_examples=3, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), which=st.sampled_from([0, 1, 2]))
 def test_theorem_1_shielded_episodes_are_never_unsafe(
@@ -465,8 +477,7 @@ def test_theorem_1_shielded_episodes_are_never_unsafe(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backup", BACKUP_POLICIES)
-@pytest.mark.parametrize("n", [2, 3, 4, 8])
+@pytest.mark.parametrize(("n", "backup"), THEOREM_CASES)
 def test_the_same_policies_collide_without_the_shield(n: int, backup: str) -> None:
     keys = jax.random.split(jax.random.key(1), EPISODES)
     for which in (0, 1, 2):
@@ -585,7 +596,7 @@ def test_straight_braking_deadlocks_in_front_of_an_obstacle_and_the_swerve_gets_
     # the clearance, where every forward proposal is refused and a car at rest cannot turn: it
     # never moves again. Under the swerve it stops turned away, drives on and reaches the goal.
     outcome = {}
-    for backup in BACKUP_POLICIES:
+    for backup in STATELESS_BACKUPS:
         world, episode = goal_seeker(backup)
         start = world.make_state(
             np.array([[-1.0, 0.0, 1.0, 0.0]]), np.array([[0.6, 0.08]]), np.array([[0.0, 0.0]])
@@ -628,7 +639,7 @@ def irrecoverable_starts(backup: str) -> tuple[CarWorld, list[CarState]]:
     return world, [overlap, rushing]
 
 
-@pytest.mark.parametrize("backup", BACKUP_POLICIES)
+@pytest.mark.parametrize("backup", STATELESS_BACKUPS)
 @pytest.mark.parametrize("method", ["naive", "mamps", "exact"])
 def test_irrecoverable_start_returns_backup_uncertified(method: str, backup: str) -> None:
     world, starts = irrecoverable_starts(backup)
@@ -812,13 +823,19 @@ def test_any_system_of_the_protocol_is_shielded() -> None:
 def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
     """Crowded, moving car states (from `random_states`), batched as a CarState."""
     raw = random_states(seed, world.n_agents, world.n_obstacles, count)
-    return jax.vmap(as_state)(
+    states = jax.vmap(as_state)(
         *(jnp.asarray(raw[k], jnp.float32) for k in ("agents", "goals", "obstacles"))
     )
+    if world.initial_steer() is None:
+        return states
+    # a committed world's memory: full lock either way, or 0 (the swerve decides)
+    lock = np.float32(world.max_steer)
+    memory = np.random.default_rng(seed).choice([lock, -lock, 0.0], (count, world.n_agents))
+    return dataclasses.replace(states, steer=jnp.asarray(memory, jnp.float32))
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("safety", "backup"), modes_and_backups())
+@pytest.mark.parametrize(("safety", "backup"), modes_and_backups(extra=(("swept", "committed"),)))
 def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds
     # at rest (every car stable, most with something ahead to swerve from), and resets
@@ -829,7 +846,7 @@ def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     states = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), moving, at_rest)
     assert shield.check_system(world, states) == {"states": 512, "agent_states": 2048}
     steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
-    if backup == "swerve":
+    if backup != "brake":
         assert world.recovery_horizon == 242  # check_system's default horizon
         assert np.mean(steering != 0) > 0.5  # most of the cars have something ahead
     else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -45,12 +46,19 @@ def random_states(world: CarWorld, seed: int, count: int) -> CarState:
     v[:, 0], v[:, -1] = 0.0, world.max_speed
     th = rng.uniform(-10.0, 10.0, (count, n))
     agents = np.concatenate([pos, v[..., None], th[..., None]], axis=-1)
+    steer = world.initial_steer((count,))
+    if steer is not None:  # a committed world's memory: full lock either way, 0, or between
+        lock = np.float32(world.max_steer)
+        pick = rng.integers(0, 4, (count, n))
+        between = rng.uniform(-lock, lock, (count, n)).astype(np.float32)
+        steer = jnp.asarray(np.choose(pick, [lock, -lock, np.float32(0), between]))
     return CarState(
         agents=jnp.asarray(agents, jnp.float32),
         goals=jnp.asarray(rng.uniform(-w, w, (count, n, 2)), jnp.float32),
         obstacles=jnp.asarray(rng.uniform(-w, w, (count, m, 2)), jnp.float32),
         t=jnp.zeros(count, jnp.int32),
         invalid_action=jnp.zeros((count, n), bool),
+        steer=steer,
     )
 
 
@@ -675,6 +683,50 @@ def test_backup_brakes_by_its_rule_and_steers_by_the_policy(backup: str) -> None
     gentle = (steer != 0) & (np.asarray(states.speeds) <= np.float32(world.swerve_slow_speed))
     np.testing.assert_array_equal(accel, np.where(gentle, np.float32(-0.25), np.float32(-1.0)))
     assert 0.2 < np.mean(gentle) < 0.5
+
+
+def test_the_committed_backup_holds_a_full_lock_steering_and_else_swerves() -> None:
+    """A committed world's backup: a car whose last step steered at full lock (either way)
+    steers so again, any other steers as the swerve; it brakes by the swerve's rule; `step`
+    remembers the steering it executed (clipped; 0 for a non-finite action); under the backup
+    a car's steering, once at full lock, never changes until it stops; a state without the
+    memory is refused with a message that says what to do."""
+    world = CarWorld(n_agents=5, n_obstacles=4, backup_policy="committed")
+    swerve = dataclasses.replace(world, backup_policy="swerve")
+    states = random_states(world, 22, 512)
+    memory = np.asarray(states.steer)
+    lock = np.float32(world.max_steer)
+    held = np.abs(memory) == lock
+    assert 0.4 < held.mean() < 0.6
+    got = np.asarray(jax.jit(jax.vmap(world.backup))(states))
+    want = np.asarray(jax.jit(jax.vmap(swerve.backup))(dataclasses.replace(states, steer=None)))
+    np.testing.assert_array_equal(got[..., 1], np.where(held, memory, want[..., 1]))
+    gentle = (got[..., 1] != 0) & (np.asarray(states.speeds) <= np.float32(world.swerve_slow_speed))
+    np.testing.assert_array_equal(
+        got[..., 0], np.where(gentle, np.float32(-0.25), np.float32(-1.0))
+    )
+    assert ((got[..., 1] != want[..., 1]) & held).any()  # it does hold against the swerve
+    # step remembers the executed steering
+    one = index(states, 0)
+    actions = jnp.asarray([[0.5, 2.0], [0.5, -0.3], [np.nan, 0.2], [0.0, -9.0], [1.0, 0.0]])
+    np.testing.assert_array_equal(
+        world.step(one, actions).steer, np.float32([lock, -0.3, 0.0, -lock, 0.0])
+    )
+    # along a backup rollout, a full-lock steering is held to the end
+    moving = eqx.tree_at(lambda s: s.agents, one, one.agents.at[:, 2].set(world.max_speed))
+
+    def body(s: CarState, _: None) -> tuple[CarState, jax.Array]:
+        return world.backup_step(s), world.backup(s)[:, 1]
+
+    steers = np.asarray(jax.lax.scan(body, moving, None, length=world.recovery_horizon)[1])
+    for car in range(world.n_agents):
+        first = np.flatnonzero(np.abs(steers[:, car]) == lock)
+        if first.size:
+            assert (steers[first[0] :, car] == steers[first[0], car]).all()
+    with pytest.raises(ValueError, match="CarState.steer"):
+        world.backup(dataclasses.replace(one, steer=None))
+    assert world.reset(jax.random.key(0)).steer.tolist() == [0.0] * 5
+    assert swerve.reset(jax.random.key(0)).steer is None
 
 
 def test_swerve_keeps_a_car_at_rest_where_it_is() -> None:

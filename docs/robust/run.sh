@@ -21,7 +21,7 @@ for setting in "4 4" "6 4"; do
   set -- $setting
   for policy in adversarial random nan; do
     for d2 in 0.05 0; do
-      for backup in brake swerve; do
+      for backup in brake swerve committed; do
         run "$out/guarantee_${1}a${2}o_${policy}_${backup}_d2_${d2}.json" \
           --agents "$1" --obstacles "$2" --policy "$policy" --backup "$backup" \
           --disturbance 0.05 --disturbance-mode adversarial --shield-disturbance "$d2"
@@ -31,9 +31,9 @@ for setting in "4 4" "6 4"; do
 done
 
 # 2. The price of robustness: the shield-trained 4A4O policy under MAMPS, D in
-#    {0, 0.01, 0.02, 0.05, 0.1}, both backups, both slip modes (D2 = D).
+#    {0, 0.01, 0.02, 0.05, 0.1}, the three backups, both slip modes (D2 = D).
 for d in 0 0.01 0.02 0.05 0.1; do
-  for backup in swerve brake; do
+  for backup in swerve committed brake; do
     for mode in adversarial random; do
       if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi  # D = 0: no slips to draw
       run "$out/price_${backup}_${mode}_d_${d}.json" --agents 4 --obstacles 4 \

@@ -33,7 +33,7 @@ def guarantee_table() -> str:
     ]
     for setting in ("4a4o", "6a4o"):
         for policy in ("adversarial", "random", "nan"):
-            for backup in ("brake", "swerve"):
+            for backup in ("brake", "swerve", "committed"):
                 for d2 in ("0.05", "0"):
                     r = row(f"guarantee_{setting}_{policy}_{backup}_d2_{d2}")
                     if r is None:
@@ -52,12 +52,13 @@ def price_table() -> tuple[str, dict]:
     """Pr(goal) against D (D2 = D) with Pr(safe) and Pr(stuck), and the plotted series."""
     series: dict[tuple[str, str], list[tuple[float, float]]] = {}
     lines = [
-        "| D | swerve, adversarial slips | swerve, random | brake, adversarial | brake, random |",
-        "|---|---|---|---|---|",
+        "| D | swerve, adversarial slips | swerve, random | committed, adversarial "
+        "| committed, random | brake, adversarial | brake, random |",
+        "|---|---|---|---|---|---|---|",
     ]
     for d in DISTURBANCES:
         cells = []
-        for backup in ("swerve", "brake"):
+        for backup in ("swerve", "committed", "brake"):
             for mode in ("adversarial", "random"):
                 r = row(f"price_{backup}_{'adversarial' if d == '0' else mode}_d_{d}")
                 if r is None:

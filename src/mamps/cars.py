@@ -28,8 +28,8 @@ BROAD_PHASE_MIN_AGENTS = 64
 """Agents from which `broad_phase="auto"` turns the braking broad phase on."""
 PLACEMENT_TRIES = 256
 """Rejection-sampling tries per placed object in `reset` (each succeeds with p >= 1/2)."""
-BackupName = Literal["brake", "swerve"]
-BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve")
+BackupName = Literal["brake", "swerve", "committed"]
+BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve", "committed")
 """The car world's backup policies by name (see `CarWorld.backup_policy`)."""
 SLIP_ROUNDING = 2.0**-20
 """Float32 rounding allowance per step and per metre of |x| + |y| in a disturbed world's
@@ -52,6 +52,8 @@ class CarState(eqx.Module):
     t: Array  # () int32: steps taken since reset
     invalid_action: Array  # (N,) bool: agent i sent a non-finite action on the last step
     slip: Array  # (N,) float32: bound on the distance of car i from (x, y) (0: known exactly)
+    steer: Array | None  # (N,) float32: car i's steering on its last step (0 after a reset),
+    # kept only by a world whose backup reads it (backup_policy="committed"); else None
 
     def __init__(
         self,
@@ -61,14 +63,20 @@ class CarState(eqx.Module):
         t: Array,
         invalid_action: Array,
         slip: Array | None = None,
+        steer: Array | None = None,
     ) -> None:
-        """All fields by name; `slip` defaults to zeros (a known state)."""
+        """All fields by name; `slip` defaults to zeros (a known state), `steer` to None.
+
+        None: no steering memory (`CarWorld.reset` and `make_state` give a committed world's
+        states zeros).
+        """
         self.agents = agents
         self.goals = goals
         self.obstacles = obstacles
         self.t = t
         self.invalid_action = invalid_action
         self.slip = jnp.zeros(jnp.shape(agents)[:-1], F32) if slip is None else slip
+        self.steer = steer
 
     @property
     def positions(self) -> Array:
@@ -166,9 +174,13 @@ class CarWorld:
     """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
     "swerve" steers fully away from the nearest robot or obstacle ahead while it brakes, so
     a car stops turned away from what it was about to hit instead of facing it (a car that
-    cannot reverse and stops facing an obstacle can never move again). Both stop within
-    `recovery_horizon` and keep a car at rest at rest. The default is "swerve" (measured in
-    docs/shield.md); "brake" is the paper's."""
+    cannot reverse and stops facing an obstacle can never move again). "committed" is the
+    swerve, except that a car whose last step steered at full lock keeps that steering
+    until it stops (the state's `steer` remembers it): its steering then no longer depends
+    on the positions, so a shield assuming a slip bound (`disturbance` > 0) can trust its
+    rollouts where the swerve's would be uncertain (measured in the README's "Robust
+    MAMPS"). All stop within `recovery_horizon` and keep a car at rest at rest. The default
+    is "swerve" (measured in docs/shield.md); "brake" is the paper's."""
     swerve_slow_speed: float = 1.0
     """At or below this speed the swerve, while it steers, brakes at only
     `swerve_decel_fraction` of max_accel, so that a slow car turns further before it stops."""
@@ -338,7 +350,7 @@ class CarWorld:
         dt = np.float32(self.dt)
         full = np.float32(-self.max_accel) * dt
         gentle = np.float32(-self.max_accel * self.swerve_decel_fraction) * dt
-        slow = self.backup_policy == "swerve" and self.swerve_decel_fraction < 1
+        slow = self.backup_policy != "brake" and self.swerve_decel_fraction < 1
         while v > 0:
             dv = gentle if slow and v <= np.float32(self.swerve_slow_speed) else full
             v = np.clip(v + dv, np.float32(0), np.float32(self.max_speed))
@@ -372,7 +384,18 @@ class CarWorld:
             obstacles=jnp.asarray(obstacles_np),
             t=jnp.asarray(t, jnp.int32),
             invalid_action=jnp.zeros(n, bool),
+            steer=self.initial_steer(),
         )
+
+    def initial_steer(self, shape: tuple[int, ...] = ()) -> Array | None:
+        """`CarState.steer` of a state without history, of batch `shape`.
+
+        Zeros (shape + (N,)) where the backup reads the steering memory
+        (backup_policy="committed"), else None.
+        """
+        if self.backup_policy != "committed":
+            return None
+        return jnp.zeros((*shape, self.n_agents), F32)
 
     @_compiled_when_eager
     def reset(self, key: Array) -> CarState:
@@ -426,6 +449,7 @@ class CarWorld:
             obstacles=placed[:m],
             t=jnp.asarray(0, jnp.int32),
             invalid_action=jnp.zeros(n, bool),
+            steer=self.initial_steer(),
         )
 
     # ----------------------------------------------------------------------------- dynamics
@@ -469,6 +493,7 @@ class CarWorld:
             t=state.t + 1,
             invalid_action=invalid,
             slip=slip,
+            steer=steer if self.backup_policy == "committed" else state.steer,
         )
 
     def _slip_bound(self, state: CarState) -> Array:
@@ -583,13 +608,17 @@ class CarWorld:
         component > 0 in its own frame; turning left when it lies dead ahead), straight when
         nothing is ahead; full braking, except that a car at or below `swerve_slow_speed`
         that steers brakes at `swerve_decel_fraction` of it, turning further before it
-        stops. The speed falls every step either way, and a car at rest neither moves nor
-        turns, so stable agents stay stable.
+        stops. "committed": the swerve, but a car whose last step steered at full lock
+        (`state.steer` = +-max_steer, by the backup or by its policy) steers so again. The
+        speed falls every step either way, and a car at rest neither moves nor turns, so
+        stable agents stay stable.
         """
         brake = jnp.broadcast_to(self._brake(), (self.n_agents, 2))
         if self.backup_policy == "brake":
             return brake
         steer = self._swerve_steer(state)
+        if self.backup_policy == "committed":
+            steer = jnp.where(self._committed(state), self._memory(state), steer)
         gentle = (steer != 0) & (state.speeds <= F32(self.swerve_slow_speed))
         decel = F32(self.max_accel * self.swerve_decel_fraction)
         accel = jnp.where(gentle, -decel, -F32(self.max_accel))
@@ -659,9 +688,26 @@ class CarWorld:
             return self.step(state, actions)
         agents = self._integrate(state.agents, actions[:, 0], actions[:, 1])
         valid = jnp.zeros(self.n_agents, bool)
-        return eqx.tree_at(
+        state = eqx.tree_at(
             lambda s: (s.agents, s.t, s.invalid_action), state, (agents, state.t + 1, valid)
         )
+        if self.backup_policy == "committed":
+            state = eqx.tree_at(lambda s: s.steer, state, actions[:, 1])
+        return state
+
+    def _memory(self, state: CarState) -> Array:
+        """`state.steer`, which a committed world's backup needs (a clear error if absent)."""
+        if state.steer is None:
+            raise ValueError(
+                'backup_policy="committed" reads each car\'s last steering from '
+                "CarState.steer, and this state has none: make states with this world's "
+                "reset or make_state, or pass steer= (zeros for a start) to CarState."
+            )
+        return jnp.asarray(state.steer, F32)
+
+    def _committed(self, state: CarState) -> Array:
+        """bool[N]: car i's last step steered at full lock, which the committed backup holds."""
+        return jnp.abs(self._memory(state)) == F32(self.max_steer)
 
     def recovers_within(self, state: CarState, steps: Array) -> Array:
         """bool[N]: the backup is sure to stop car i safely within `steps` steps from `state`.
@@ -715,7 +761,7 @@ class CarWorld:
         v = jnp.abs(speeds)
         a, dt = F32(self.max_accel), F32(self.dt)
         d = a * dt
-        if self.backup_policy == "swerve":
+        if self.backup_policy != "brake":
             s, f = F32(self.swerve_slow_speed), F32(self.swerve_decel_fraction)
         else:
             s, f = F32(0), F32(1)
@@ -804,8 +850,10 @@ class CarWorld:
             rel0 = pairwise(p0, jnp.concatenate([p0, z]))
             rel1 = pairwise(p1, jnp.concatenate([p1, z]))
             ok = ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
-        if self.disturbance > 0 and self.backup_policy == "swerve":
+        if self.disturbance > 0 and self.backup_policy != "brake":
             sure = self._swerve_determined(state) | self._clear_whatever_it_steers(state)
+            if self.backup_policy == "committed":
+                sure = sure | self._committed(state)  # its steering is the memory's
             ok = ok & (sure | (state.speeds == 0))
         return ok
 

@@ -221,12 +221,19 @@ def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[f
     rng = np.random.default_rng(0)
     e = rng.integers(0, e_count, LATENCY_SAMPLES)
     t = rng.integers(0, t_count - 1, LATENCY_SAMPLES)
+    steer = world.initial_steer((LATENCY_SAMPLES,))
+    if steer is not None:  # the steering of the step that led to each state (0 at the start)
+        acted = np.asarray(run.steps.actions, np.float32)[e, np.maximum(t - 1, 0)]
+        finite = np.all(np.isfinite(acted), axis=-1) & (t > 0)[:, None]  # as `step` reads it
+        last = np.clip(acted[..., 1], -world.max_steer, world.max_steer)
+        steer = jnp.asarray(np.where(finite, last, 0).astype(np.float32))
     states = CarState(
         agents=jnp.asarray(agents[e, t]),
         goals=jnp.asarray(run.start.goals[e]),
         obstacles=jnp.asarray(run.start.obstacles[e]),
         t=jnp.asarray(t, jnp.int32),
         invalid_action=jnp.zeros((LATENCY_SAMPLES, world.n_agents), bool),
+        steer=steer,
     )
     keys = jax.random.split(jax.random.key(1), LATENCY_SAMPLES)
     proposed = jax.jit(jax.vmap(policy))(states, keys)

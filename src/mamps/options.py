@@ -50,7 +50,9 @@ class WorldFlags:
     margin: Annotated[float | None, _default("margin")] = None
     """Safety margin m added to every contact distance."""
     backup: Annotated[BackupName | None, _default("backup_policy")] = None
-    """The shields' backup: "swerve" (brake, steering away from what is ahead) or "brake"."""
+    """The shields' backup: "swerve" (brake, steering away from what is ahead), "committed"
+    (the swerve, holding a full-lock steering once taken: for a shield assuming slips) or
+    "brake"."""
 
     def world_fields(self) -> dict[str, Any]:
         """The `CarWorld` fields these flags set (the unset ones left out)."""

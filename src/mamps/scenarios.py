@@ -140,6 +140,7 @@ def _recoverable(world: CarWorld) -> Callable[[float, float, np.ndarray], np.nda
             obstacles=obstacles,
             t=jnp.asarray(0, jnp.int32),
             invalid_action=jnp.zeros(world.n_agents, bool),
+            steer=world.initial_steer(),
         )
         proposed = jnp.where(use_learned[:, None], learned, world.backup(state))
         return check(state, proposed)[1].recoverable

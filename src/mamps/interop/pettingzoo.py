@@ -32,8 +32,9 @@ RENDER_MODES = ("rgb_array",)
 class _Layout:
     """Where a step's results lie in the one float32 buffer fetched to the host per step.
 
-    The buffer is the next state (agents, goals, obstacles, t, invalid_action), then
-    observations, rewards and the per-agent flags, then the two scalar flags. Every value is
+    The buffer is the next state (agents, goals, obstacles, t, invalid_action, and the
+    steering memory where the world keeps one), then observations, rewards and the per-agent
+    flags, then the two scalar flags. Every value is
     exact in float32 (positions are float32, t < 2**24, flags 0 or 1), so the state travels
     through the buffer unchanged: the next step reads it back.
     """
@@ -46,12 +47,14 @@ class _Layout:
             )
         n, m = world.n_agents, world.n_obstacles
         self.n, self.m, self.obs_dim = n, m, world.obs_dim
+        self.memory = world.initial_steer() is not None
         sizes = {
             "agents": 4 * n,
             "goals": 2 * n,
             "obstacles": 2 * m,
             "t": 1,
             "last_invalid": n,
+            "steer": n if self.memory else 0,
             "obs": n * world.obs_dim,
             "flags": 5 * n,  # reward, reached, safe, invalid_action, use_learned
             "scalars": 2,  # certified, truncated
@@ -75,6 +78,7 @@ class _Layout:
             s.obstacles,
             s.t,
             s.invalid_action,
+            *([] if s.steer is None else [s.steer]),
             tr.obs,
             flags,
             jnp.stack([tr.certified, tr.truncated]),
@@ -90,6 +94,7 @@ class _Layout:
             obstacles=buf[sl["obstacles"]].reshape(m, 2),
             t=buf[sl["t"]][0].astype(np.int32),
             invalid_action=buf[sl["last_invalid"]] != 0,
+            steer=buf[sl["steer"]] if self.memory else None,
         )
 
 
@@ -315,7 +320,7 @@ def pettingzoo_env(
         seed: Seed of the env's key stream (`reset(seed=...)` restarts it); None draws one.
         render_mode: None or "rgb_array".
         **world_kwargs: Any other `CarWorld` field (episode_steps, safety, dt, ...);
-            `backup_policy` ("swerve" or "brake") is the shield's backup.
+            `backup_policy` ("swerve", "committed" or "brake") is the shield's backup.
 
     Raises:
         ValueError: For an invalid world, shield method or render mode.
