@@ -34,9 +34,9 @@ class _Layout:
 
     The buffer is the next state (agents, goals, obstacles, t, invalid_action, and the
     steering memory where the world keeps one), then observations, rewards and the per-agent
-    flags, then the two scalar flags. Every value is
-    exact in float32 (positions are float32, t < 2**24, flags 0 or 1), so the state travels
-    through the buffer unchanged: the next step reads it back.
+    flags, then the two scalar flags. Every value is exact in float32 (positions and
+    steerings are float32, t < 2**24, flags 0 or 1), so the state travels through the buffer
+    unchanged: the next step reads it back.
     """
 
     def __init__(self, world: CarWorld) -> None:
