@@ -1,6 +1,6 @@
 """Tables and the plot of the robust-MAMPS experiment, from the rows `docs/robust/run.sh` wrote.
 
-Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's two tables, writes
+Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's three tables, writes
 docs/robust/price.png).
 """
 
@@ -74,6 +74,28 @@ def price_table() -> tuple[str, dict]:
     return "\n".join(lines), series
 
 
+def trained_table(series: dict) -> str:
+    """The policy trained under the committed backup's shield, against D (D2 = D)."""
+    lines = ["| D | adversarial slips | random slips |", "|---|---|---|"]
+    for d in DISTURBANCES:
+        cells = []
+        for mode in ("adversarial", "random"):
+            r = row(f"trained_committed_{'adversarial' if d == '0' else mode}_d_{d}")
+            if r is None:
+                cells.append("-")
+                continue
+            lo, hi = r["pr_goal_ci"]
+            cells.append(
+                f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] "
+                f"(safe {r['pr_safe']:.3f}, stuck {r['pr_stuck']:.3f})"
+            )
+            series.setdefault(("committed, trained under it", mode), []).append(
+                (float(d), r["pr_goal"])
+            )
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot(series: dict) -> Path:
     """docs/robust/price.png: Pr(goal) against D per backup and slip mode."""
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
@@ -98,4 +120,6 @@ if __name__ == "__main__":
     print()
     table, series = price_table()
     print(table)
+    print()
+    print(trained_table(series))
     print(f"\nwrote {plot(series)}")
