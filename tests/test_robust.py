@@ -428,6 +428,24 @@ def test_disturbance_flags_records_and_errors(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_evaluate_runs_the_committed_backup_with_its_memory(tmp_path):
+    """`mamps evaluate --backup committed` under slips: the row names the backup, every agent
+    safe and every action certified, and the latency states carry the steering memory."""
+    out = tmp_path / "rows.json"
+    main(
+        [
+            *["evaluate", "--agents", "2", "--obstacles", "1", "--policy", "adversarial"],
+            *["--methods", "mamps", "--episodes", "4", "--backup", "committed"],
+            *["--disturbance", "0.05", "--disturbance-mode", "adversarial", "--json", str(out)],
+        ]
+    )
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["backup"] == "committed" and row["shield_disturbance"] == 0.05
+    assert row["pr_safe"] == 1.0 and row["certified_fraction"] == 1.0
+    assert row["latency_us_median"] > 0
+
+
+@pytest.mark.slow
 @pytest.mark.xdist_group("robust_states")
 @pytest.mark.parametrize("backup", ["brake", "swerve", "committed"])
 def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_states):
