@@ -28,8 +28,8 @@ def guarantee_table() -> str:
     """Robust (D2 = D) against nominal (D2 = 0) shields on a D = 0.05 world."""
     lines = [
         "| setting | policy | backup | shield assumes | Pr(safe) | agent-episodes with a contact"
-        " | certified | Pr(goal) |",
-        "|---|---|---|---|---|---|---|---|",
+        " | certified | Pr(goal) | Pr(stuck) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for setting in ("4a4o", "6a4o"):
         for policy in ("adversarial", "random", "nan"):
@@ -43,44 +43,27 @@ def guarantee_table() -> str:
                     lines.append(
                         f"| {setting.upper()} | {policy} | {backup} | D2 = {d2} "
                         f"| {r['pr_safe']:.3f} | {unsafe} of {trials} "
-                        f"| {r['certified_fraction']:.3f} | {r['pr_goal']:.3f} |"
+                        f"| {r['certified_fraction']:.3f} | {r['pr_goal']:.3f} "
+                        f"| {r['pr_stuck']:.3f} |"
                     )
     return "\n".join(lines)
 
 
-def price_table() -> tuple[str, dict]:
-    """Pr(goal) against D (D2 = D) with Pr(safe) and Pr(stuck), and the plotted series."""
-    series: dict[tuple[str, str], list[tuple[float, float]]] = {}
+def against_d(columns: list[tuple[str, str, str, str]], series: dict) -> str:
+    """A table of Pr(goal) [95% CI] (Pr(safe), Pr(stuck)) against D, one row per D.
+
+    `columns`: (header, file stem, slip mode, plotted series label); a cell reads
+    docs/robust/{stem}_{mode}_d_{D}.json, the adversarial file at D = 0 (no slips to draw
+    there). Each value found is added to `series[(label, mode)]`.
+    """
     lines = [
-        "| D | swerve, adversarial slips | swerve, random | committed, adversarial "
-        "| committed, random | brake, adversarial | brake, random |",
-        "|---|---|---|---|---|---|---|",
+        "| D | " + " | ".join(column[0] for column in columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
     ]
     for d in DISTURBANCES:
         cells = []
-        for backup in ("swerve", "committed", "brake"):
-            for mode in ("adversarial", "random"):
-                r = row(f"price_{backup}_{'adversarial' if d == '0' else mode}_d_{d}")
-                if r is None:
-                    cells.append("-")
-                    continue
-                lo, hi = r["pr_goal_ci"]
-                cells.append(
-                    f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] "
-                    f"(safe {r['pr_safe']:.3f}, stuck {r['pr_stuck']:.3f})"
-                )
-                series.setdefault((backup, mode), []).append((float(d), r["pr_goal"]))
-        lines.append(f"| {d} | " + " | ".join(cells) + " |")
-    return "\n".join(lines), series
-
-
-def trained_table(series: dict) -> str:
-    """The policy trained under the committed backup's shield, against D (D2 = D)."""
-    lines = ["| D | adversarial slips | random slips |", "|---|---|---|"]
-    for d in DISTURBANCES:
-        cells = []
-        for mode in ("adversarial", "random"):
-            r = row(f"trained_committed_{'adversarial' if d == '0' else mode}_d_{d}")
+        for _, stem, mode, label in columns:
+            r = row(f"{stem}_{'adversarial' if d == '0' else mode}_d_{d}")
             if r is None:
                 cells.append("-")
                 continue
@@ -89,11 +72,29 @@ def trained_table(series: dict) -> str:
                 f"{r['pr_goal']:.3f} [{lo:.3f}, {hi:.3f}] "
                 f"(safe {r['pr_safe']:.3f}, stuck {r['pr_stuck']:.3f})"
             )
-            series.setdefault(("committed, trained under it", mode), []).append(
-                (float(d), r["pr_goal"])
-            )
+            series.setdefault((label, mode), []).append((float(d), r["pr_goal"]))
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def price_table() -> tuple[str, dict]:
+    """Pr(goal) against D (D2 = D) per backup and slip mode, and the plotted series."""
+    series: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    columns = [
+        (f"{backup}, {'adversarial slips' if first else mode}", f"price_{backup}", mode, backup)
+        for backup in ("swerve", "committed", "brake")
+        for first, mode in ((backup == "swerve", "adversarial"), (False, "random"))
+    ]
+    return against_d(columns, series), series
+
+
+def trained_table(series: dict) -> str:
+    """The policy trained under the committed backup's shield, against D (D2 = D)."""
+    label = "committed, trained under it"
+    columns = [
+        (f"{mode} slips", "trained_committed", mode, label) for mode in ("adversarial", "random")
+    ]
+    return against_d(columns, series)
 
 
 def plot(series: dict) -> Path:
