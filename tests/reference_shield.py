@@ -8,7 +8,10 @@ the benchmark compare the JAX shield with it decision for decision.
   swept along each straight Euler segment (closed-form closest approach). The backup is the
   paper's (full braking, straight) or, with `backup_policy="swerve"`, our extension: steering
   fully away from the nearest robot or obstacle ahead while braking, fully, or at
-  `swerve_decel_fraction` of max_accel while it steers at or below `swerve_slow_speed`.
+  `swerve_decel_fraction` of max_accel while it steers at or below `swerve_slow_speed`; or
+  `backup_policy="committed"`: the swerve, except that a car whose last step steered at full
+  lock steers so again. Its states carry that memory as a fifth column (x, y, v, theta,
+  last steering), which `step` writes.
 - `is_recoverable`: Algorithm 2 line by line, with a leading batch axis so that many checks
   run at once. The safety test of step t is step safety (the segment from the previous state;
   for t = 0 the segment from the shield's current state), which is the paper's check at the
@@ -55,7 +58,8 @@ class Cars:
     # ---------------------------------------------------------------- dynamics f
 
     def step(self, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """agents (..., N, 4) [x, y, v, theta], actions (..., N, 2) [accel, steer]."""
+        """agents (..., N, 4) [x, y, v, theta] (committed: (..., N, 5), the last steering
+        fifth), actions (..., N, 2) [accel, steer]."""
         actions = np.asarray(actions, F32)
         bad = ~np.all(np.isfinite(actions), axis=-1, keepdims=True)
         brake = np.array([-self.max_accel, 0.0], F32)
@@ -69,23 +73,28 @@ class Cars:
         out[..., 1] = y + v * np.sin(th) * dt
         out[..., 2] = np.clip(v + a * dt, F32(0), F32(self.max_speed))
         out[..., 3] = th + (v / F32(self.wheelbase)) * np.tan(steer) * dt
+        if self.backup_policy == "committed":
+            out[..., 4] = steer  # the executed steering: clipped, 0 for a non-finite action
         return out
 
     def backup(self, agents: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
-        """pi_backup (..., N, 2): full braking, straight ("brake") or swerving ("swerve").
+        """pi_backup (..., N, 2): full braking, straight ("brake"), swerving ("swerve") or
+        swerving with the last full-lock steering held ("committed").
 
         The swerve steers at -max_steer if the nearest robot or obstacle centre with a positive
         forward component in the car's frame (x ahead, y left) lies to its left, at +max_steer
         if it lies to its right or dead ahead, and straight if nothing is ahead. It brakes at
         max_accel, except while it steers at a speed <= swerve_slow_speed, where it brakes at
-        swerve_decel_fraction * max_accel. Both keep a car at rest at rest. `obstacles`
-        (..., M, 2) is needed for the swerve only.
+        swerve_decel_fraction * max_accel. The committed backup steers as the swerve, except
+        that a car whose last steering (the state's fifth column) is +-max_steer keeps it; it
+        brakes by the same rule. All keep a car at rest at rest. `obstacles` (..., M, 2) is
+        needed for the swerve and the committed backup only.
         """
         shape = agents.shape[:-1] + (2,)
         brake = np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
         if self.backup_policy == "brake":
             return brake
-        assert self.backup_policy == "swerve" and obstacles is not None
+        assert self.backup_policy in ("swerve", "committed") and obstacles is not None
         p, th = agents[..., :2], agents[..., 3]
         n = p.shape[-2]
         others = np.concatenate([p, obstacles], axis=-2)  # (..., N + M, 2)
@@ -100,6 +109,9 @@ class Cars:
         side = np.take_along_axis(left, nearest, axis=-1)[..., 0]
         away = np.where(side > 0, F32(-self.max_steer), F32(self.max_steer))
         steer = np.where(candidate.any(axis=-1), away, F32(0)).astype(F32)
+        if self.backup_policy == "committed":
+            last = agents[..., 4]
+            steer = np.where(np.abs(last) == F32(self.max_steer), last, steer).astype(F32)
         slow = agents[..., 2] <= F32(self.swerve_slow_speed)
         gentle = F32(-self.max_accel * self.swerve_decel_fraction)
         accel = np.where((steer != 0) & slow, gentle, F32(-self.max_accel))

@@ -23,6 +23,7 @@ from mamps.cars import F32, _sincos
 from mamps.geometry import pairwise
 from mamps.shield import _backup_rollout
 from mamps.system import step_checks
+from memories import steering_memory
 
 
 class Plain(CarWorld):
@@ -114,10 +115,9 @@ def crowded_states(world: CarWorld, count: int, seed: int) -> tuple[CarState, ja
     heading = jax.random.uniform(k4, (count, n), minval=-np.pi, maxval=np.pi)
     agents = states.agents.at[..., 2].set(speed).at[..., 3].set(heading)
     states = _swap(states, agents)
-    if states.steer is not None:  # a committed world's memory: full lock either way, or 0
-        lock = jnp.float32(world.max_steer)
-        memory = jax.random.choice(k3, jnp.stack([lock, -lock, 0.0]), (count, n))
-        states = eqx.tree_at(lambda s: s.steer, states, memory)
+    memory = steering_memory(world, (count, n), seed)
+    if memory is not None:
+        states = eqx.tree_at(lambda s: s.steer, states, jnp.asarray(memory))
     proposed = jax.random.uniform(k5, (count, n, 2), minval=-1.5, maxval=1.5)
     return states, proposed
 

@@ -29,6 +29,7 @@ from mamps.cli import main
 from mamps.disturbances import adversarial_slip, make_disturbance, random_slip
 from mamps.episode import episode_keys, outcomes, run_episodes, shielded_step
 from mamps.shield import Shield
+from memories import steering_memory
 
 STEPS = 120
 """Episode length of the property's episodes (past the first encounters of 4A4O)."""
@@ -457,8 +458,7 @@ def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_state
     world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup, disturbance=0.05)
     s = moving_states
     states = with_slip(s, jax.random.uniform(jax.random.key(0), s.slip.shape, maxval=0.02))
-    if backup == "committed":  # a steering memory: full lock either way, or 0
-        lock = jnp.float32(world.max_steer)
-        memory = jax.random.choice(jax.random.key(1), jnp.stack([lock, -lock, 0.0]), s.slip.shape)
-        states = dataclasses.replace(states, steer=memory)
+    memory = steering_memory(world, s.slip.shape, seed=1)
+    if memory is not None:
+        states = dataclasses.replace(states, steer=jnp.asarray(memory))
     check_system(world, states)

@@ -21,6 +21,7 @@ import reference_shield as ref
 from mamps import CarState, CarWorld, scenarios, shield
 from mamps.cars import BACKUP_POLICIES
 from mamps.shield import Shield, is_recoverable
+from memories import steering_memory
 
 MODES = ("swept", "sampled")
 REFERENCE_BACKUP = "brake"
@@ -32,8 +33,9 @@ SLOW = pytest.mark.slow
 
 
 STATELESS_BACKUPS = tuple(b for b in BACKUP_POLICIES if b != "committed")
-"""The backups the literal transcription has (the committed one's steering memory is not
-transcribed); the committed backup is tested where its own cases are added."""
+"""The backups without a steering memory, for the cases whose states have none; the
+committed backup has its own cases (parity with the transcription, whose states carry the
+memory as a fifth column; Theorem 1 at N = 4; `check_system`)."""
 
 
 def modes_and_backups(
@@ -125,13 +127,28 @@ def _candidate_states(seed: int, n: int, m: int, count: int) -> dict[str, np.nda
     }
 
 
+def with_memory(states: dict[str, np.ndarray], seed: int = 0) -> dict[str, np.ndarray]:
+    """`states` with a committed world's steering memory as the agents' fifth column (the
+    transcription's layout): full lock either way, 0 or inside the lock, a quarter each."""
+    count, n = states["agents"].shape[:2]
+    world = CarWorld(
+        n_agents=n, n_obstacles=states["obstacles"].shape[1], backup_policy="committed"
+    )
+    memory = steering_memory(world, (count, n), seed, between=True)
+    assert memory is not None
+    return dict(states, agents=np.concatenate([states["agents"], memory[..., None]], axis=-1))
+
+
 def as_state(agents: jax.Array, goals: jax.Array, obstacles: jax.Array) -> CarState:
+    """A CarState of the transcription's agents: (N, 4), or (N, 5) with the committed
+    backup's steering memory as the fifth column."""
     return CarState(
-        agents=agents,
+        agents=agents[:, :4],
         goals=goals,
         obstacles=obstacles,
         t=jnp.asarray(0, jnp.int32),
         invalid_action=jnp.zeros(agents.shape[0], bool),
+        steer=agents[:, 4] if agents.shape[1] == 5 else None,
     )
 
 
@@ -247,6 +264,35 @@ def test_mamps_and_naive_match_the_literal_transcription(n: int, safety: str) ->
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("n", "safety"), [(3, "sampled"), (4, "swept")])
+def test_committed_decisions_match_the_transcription(n: int, safety: str) -> None:
+    # The committed backup with a steering memory (full lock either way, 0, or inside the
+    # lock, a quarter each), transcribed as the agents' fifth column.
+    states = with_memory(random_states(seed=n, n=n, m=OBSTACLES, count=SWERVE_PARITY_STATES))
+    memory = states["agents"][..., 4]
+    world = CarWorld(n_agents=n, n_obstacles=OBSTACLES, backup_policy="committed")
+    got, diverged = assert_parity(states, safety, backup="committed")
+    intervened = ~got["mamps"]["use_learned"].all(axis=1)
+    assert (
+        0.1 < intervened.mean() < 0.9
+        and (got["mamps"]["use_learned"].any(axis=1) & intervened).any()
+    )
+    # the memory decides: where a held full lock differs from what the swerve would steer
+    swerve = reference_cars(n, OBSTACLES, safety, "swerve")
+    on_backup = ~got["mamps"]["use_learned"]
+    want_swerve = swerve.backup(states["agents"][..., :4], states["obstacles"])[..., 1]
+    steering = got["mamps"]["actions"][..., 1]
+    held = np.abs(memory) == np.float32(world.max_steer)
+    np.testing.assert_array_equal(steering[on_backup & held], memory[on_backup & held])
+    assert (steering != want_swerve)[on_backup & held].mean() > 0.1
+    np.testing.assert_array_equal(steering[on_backup & ~held], want_swerve[on_backup & ~held])
+    print(
+        f"N={n} {safety} committed: MAMPS intervened in {intervened.mean():.1%} of states; "
+        f"all-backup failed in {diverged / len(intervened):.1%}"
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("n", "safety"), [(3, "sampled"), (4, "swept")])
 def test_swerve_decisions_match_the_transcription(n: int, safety: str) -> None:
     # The same parity with the swerve backup, transcribed in tests/reference_shield.py
     # (the states were drawn recoverable under the brake; under the swerve they are a mix too).
@@ -315,12 +361,15 @@ def test_swept_safety_sees_contacts_between_samples_and_matches_the_transcriptio
         pytest.param(3, "swept", "brake", marks=SLOW),
         pytest.param(4, "swept", "brake", marks=SLOW),
         pytest.param(3, "swept", "swerve", marks=SLOW),
+        pytest.param(3, "swept", "committed", marks=SLOW),
     ],
 )
 def test_exact_matches_equation_1_and_keeps_at_least_as_many_as_mamps(
     n: int, safety: str, backup: str
 ) -> None:
     states = random_states(seed=100 + n, n=n, m=OBSTACLES, count=200)
+    if backup == "committed":
+        states = with_memory(states, seed=n)
     got = run_jax(states, safety, ("mamps", "exact"), backup)
     want = run_reference(states, safety, ref.exact, backup)
     for k, (b, actions, certified) in enumerate(want):
@@ -826,12 +875,8 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
     states = jax.vmap(as_state)(
         *(jnp.asarray(raw[k], jnp.float32) for k in ("agents", "goals", "obstacles"))
     )
-    if world.initial_steer() is None:
-        return states
-    # a committed world's memory: full lock either way, or 0 (the swerve decides)
-    lock = np.float32(world.max_steer)
-    memory = np.random.default_rng(seed).choice([lock, -lock, 0.0], (count, world.n_agents))
-    return dataclasses.replace(states, steer=jnp.asarray(memory, jnp.float32))
+    memory = steering_memory(world, (count, world.n_agents), seed)
+    return states if memory is None else dataclasses.replace(states, steer=jnp.asarray(memory))
 
 
 @pytest.mark.slow

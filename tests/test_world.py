@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from mamps import CarState, CarWorld
 from mamps.cars import BACKUP_POLICIES, PLACEMENT_DENSITY
 from mamps.geometry import segment_within as _segment_within
+from memories import steering_memory
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -46,19 +47,14 @@ def random_states(world: CarWorld, seed: int, count: int) -> CarState:
     v[:, 0], v[:, -1] = 0.0, world.max_speed
     th = rng.uniform(-10.0, 10.0, (count, n))
     agents = np.concatenate([pos, v[..., None], th[..., None]], axis=-1)
-    steer = world.initial_steer((count,))
-    if steer is not None:  # a committed world's memory: full lock either way, 0, or between
-        lock = np.float32(world.max_steer)
-        pick = rng.integers(0, 4, (count, n))
-        between = rng.uniform(-lock, lock, (count, n)).astype(np.float32)
-        steer = jnp.asarray(np.choose(pick, [lock, -lock, np.float32(0), between]))
+    steer = steering_memory(world, (count, n), seed, between=True)
     return CarState(
         agents=jnp.asarray(agents, jnp.float32),
         goals=jnp.asarray(rng.uniform(-w, w, (count, n, 2)), jnp.float32),
         obstacles=jnp.asarray(rng.uniform(-w, w, (count, m, 2)), jnp.float32),
         t=jnp.zeros(count, jnp.int32),
         invalid_action=jnp.zeros((count, n), bool),
-        steer=steer,
+        steer=None if steer is None else jnp.asarray(steer),
     )
 
 
