@@ -301,6 +301,40 @@ def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsy
     assert "world.margin: file has 0.03, expected 0.04" in message
 
 
+@pytest.mark.slow
+def test_train_in_a_disturbed_world_under_the_robust_shield(tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny = ["--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4"]
+    tiny += ["--buffer-size", "64", "--n-envs", "2", "--rollout-steps", "4"]
+    tiny += ["--updates-per-iter", "2", "--warmup-steps", "0", "--eval-episodes", "2"]
+    args = ["train", "--agents", "2", "--obstacles", "1", "--out", str(out), "--no-progress"]
+    args += [*tiny, "--backup", "committed", "--shield", "mamps", "--eval-every", "8"]
+    # refusals name their flags, before anything is compiled
+    assert refused(capsys, [*args, "--disturbance", "-0.1"]).startswith("--disturbance -0.1 ")
+    with pytest.raises(SystemExit) as exited:  # tyro's own refusal of a choice
+        main([*args, "--disturbance-mode", "wild"])
+    assert exited.value.code == 2
+    assert "invalid choice 'wild' for argument '--disturbance-mode'" in capsys.readouterr().err
+    assert not out.exists()
+    slips = ["--disturbance", "0.05", "--disturbance-mode", "adversarial"]
+    main([*args, *slips, "--steps", "16"])
+    config = json.loads((out / "config.json").read_text())
+    assert config["world"]["disturbance"] == 0.05
+    assert config["train"]["disturbance_mode"] == "adversarial"
+    header, _ = ckpt.read_header(out / "policy.eqx")
+    assert header.world_config().disturbance == 0.05
+    with open(out / "metrics.csv", newline="") as f:
+        evaluated = [r for r in csv.DictReader(f) if r["eval_pr_goal"]]
+    assert evaluated and all(float(r["eval_pr_safe"]) == 1.0 for r in evaluated)
+    # resuming keeps the bound and the slips' mode
+    message = refused(capsys, [*args, "--steps", "32", "--resume"])
+    assert "world.disturbance: file has 0.05, expected 0.0" in message
+    message = refused(capsys, [*args, "--disturbance", "0.05", "--steps", "32", "--resume"])
+    assert "train.disturbance_mode: file has 'adversarial', expected 'random'" in message
+    main([*args, *slips, "--steps", "32", "--resume"])
+    assert json.loads((out / "config.json").read_text())["train"]["total_steps"] == 32
+
+
 # ----------------------------------------------------------------------------- import
 
 

@@ -102,11 +102,13 @@ def _collected(world: CarWorld, **fields):
 
 
 def _swept_safe(world: CarWorld, data) -> np.ndarray:
-    judge = dataclasses.replace(world, safety="swept")
+    judge = dataclasses.replace(world, safety="swept", disturbance=0.0)  # the true states
     before, after = _states(world, data.obs), _states(world, data.next_obs)
     return np.asarray(jax.vmap(judge.safe_step)(before, after))
 
 
+SLIP = 0.05
+"""D of the disturbed collection: each step a car slips by up to 5% of its step's length."""
 BUFFERS = "buffers"
 """The xdist_group of the tests that share `buffers` (each buffer is one trainer compile)."""
 
@@ -116,6 +118,7 @@ def buffers(crowded) -> Callable[[str], object]:
     """Buffers of the same exploration, each collected on first use: executed (under either
     backup), proposed + penalty, no shield."""
     brake = dataclasses.replace(crowded, backup_policy="brake")
+    slipping = dataclasses.replace(crowded, backup_policy="committed", disturbance=SLIP)
     collect = {
         "swerve": lambda: _collected(crowded, shield="mamps"),
         "brake": lambda: _collected(brake, shield="mamps"),
@@ -123,6 +126,8 @@ def buffers(crowded) -> Callable[[str], object]:
             crowded, shield="mamps", learn_from="proposed", intervention_weight=0.5
         ),
         "none": lambda: _collected(crowded),
+        "slipping": lambda: _collected(slipping, shield="mamps", disturbance_mode="adversarial"),
+        "slipping, no shield": lambda: _collected(slipping, disturbance_mode="adversarial"),
     }
     return functools.cache(lambda kind: collect[kind]())
 
@@ -138,6 +143,31 @@ def test_shielded_collection_executes_only_safe_shielded_actions(crowded, buffer
     before, after = _states(world, data.obs), _states(world, data.next_obs)
     replay = jax.vmap(world.step)(before, jnp.asarray(data.actions))
     np.testing.assert_allclose(np.asarray(replay.agents), np.asarray(after.agents), atol=2e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group(BUFFERS)
+def test_disturbed_collection_slips_and_the_robust_shield_keeps_it_safe(crowded, buffers):
+    # Training in a disturbed world (`mamps train --disturbance`): every collected step
+    # slips (adversarially, the full bound towards the nearest object), the robust shield
+    # keeps every executed step safe, and without it the same exploration collides.
+    world = dataclasses.replace(crowded, backup_policy="committed")
+    data = buffers("slipping")
+    assert _swept_safe(world, data).all()
+    before, after = _states(world, data.obs), _states(world, data.next_obs)
+    replay = jax.vmap(world.step)(before, jnp.asarray(data.actions))  # the nominal step
+    off = np.linalg.norm(
+        np.asarray(after.agents)[..., :2] - np.asarray(replay.agents)[..., :2], axis=-1
+    )
+    bound = SLIP * world.dt * np.asarray(before.agents)[..., 2]
+    moving = bound > 1e-4
+    assert moving.mean() > 0.1  # 12% here (random exploration from rest)
+    np.testing.assert_array_less(off, bound + 1e-6)  # within D v dt (float32 rounding)
+    assert np.median(off[moving] / bound[moving]) > 0.9  # adversarial: the full bound
+    np.testing.assert_allclose(  # speed and heading are exact
+        np.asarray(after.agents)[..., 2], np.asarray(replay.agents)[..., 2], atol=2e-5
+    )
+    assert not _swept_safe(world, buffers("slipping, no shield")).all()
 
 
 @pytest.mark.slow
@@ -172,6 +202,10 @@ def test_shield_options_are_validated():
         TrainConfig(shield="mamps", intervention_weight=-1.0)
     with pytest.raises(ValueError, match="only apply when training under a shield"):
         TrainConfig(intervention_weight=1.0)
+    with pytest.raises(
+        ValueError, match="disturbance_mode='wild' is invalid: choose one of random"
+    ):
+        TrainConfig(disturbance_mode="wild")
 
 
 # --------------------------------------------------------------------------- runs and policies

@@ -7,6 +7,8 @@ The rule that picks which shield-trained file ships (docs/training/README.md): 5
 from `eval_keys(2026, 500)` (a stream neither training nor `mamps reproduce` draws from),
 under MAMPS with each checkpoint's own world (its backup), Pr(goal) with its 95% Wilson
 interval, Pr(stuck), Pr(safe) and the intervention rate; then the same episodes unshielded.
+A checkpoint trained in a disturbed world (`mamps train --disturbance D`) is ranked in it:
+its slips drawn as in its training (`disturbance_mode`), the shield assuming D.
 A folder stands for its `best_policy.eqx` and `policy.eqx`.
 """
 
@@ -17,6 +19,7 @@ from pathlib import Path
 
 from summarise import EPISODES, EVAL_SEED
 
+from mamps.disturbances import make_disturbance
 from mamps.evaluate import wilson_interval
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.evaluation import eval_keys, evaluate_policy
@@ -50,8 +53,9 @@ def main() -> None:
         header, _ = ckpt.read_header(path)
         world = header.world_config()
         policy = load_policy_file(path)
-        under = evaluate_policy(world, policy, keys, Shield(world, "mamps"))
-        free = evaluate_policy(world, policy, keys)
+        slips = make_disturbance(world, header.train_config().disturbance_mode)
+        under = evaluate_policy(world, policy, keys, Shield(world, "mamps"), slips)
+        free = evaluate_policy(world, policy, keys, disturb=slips)
         agents = args.episodes * world.n_agents
         low, high = wilson_interval(round(under.pr_goal * agents), agents)
         print(

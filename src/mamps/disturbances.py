@@ -15,6 +15,7 @@ Below the episode program, which takes a `Disturb` function; above the world.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -24,8 +25,10 @@ from mamps.cars import CarState, CarWorld
 
 Disturb = Callable[[CarState, Array], Array]
 """`disturb(state, key) -> w (N, 2)`, the slips of the step from `state`."""
-DISTURBANCE_MODES: tuple[str, ...] = ("random", "adversarial")
-"""How `mamps evaluate --disturbance-mode` draws the slips (see the module docs)."""
+DisturbanceMode = Literal["random", "adversarial"]
+DISTURBANCE_MODES: tuple[str, ...] = get_args(DisturbanceMode)
+"""How `mamps evaluate` and `mamps train` (`--disturbance-mode`) draw the slips (see the
+module docs)."""
 
 
 def _bound(world: CarWorld, state: CarState) -> Array:

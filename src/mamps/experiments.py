@@ -9,7 +9,7 @@ import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +17,7 @@ import numpy as np
 import tyro
 
 from mamps.cars import BackupName, CarState, CarWorld
-from mamps.disturbances import make_disturbance
+from mamps.disturbances import DisturbanceMode, make_disturbance
 from mamps.episode import Episode, episode_keys, run_episodes
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
 from mamps.named import SETTINGS, make_policy, make_shield
@@ -62,8 +62,8 @@ class EvaluateCommand:
     """Write the per-episode rows here."""
     disturbance: float = 0.0
     """D: on each step a car may slip by up to D times the distance it travels (0: the exact
-    world; > 0 needs --backup brake)."""
-    disturbance_mode: Literal["random", "adversarial"] = "random"
+    world)."""
+    disturbance_mode: DisturbanceMode = "random"
     """How the slips are drawn: uniform in each car's disc, or each car pushed the full bound
     towards its nearest robot or obstacle."""
     shield_disturbance: Annotated[float | None, _hint("--disturbance")] = None

@@ -54,6 +54,10 @@ class TrainCommand:
     """Output folder; an existing, non-empty one needs --force or --resume."""
     world: WorldFlags = WorldFlags()
     reward: RewardFlags = RewardFlags()
+    disturbance: float = 0.0
+    """D: on every training and held-out step each car slips by up to D times the distance it
+    travels (drawn by --disturbance-mode), and a shield (--shield) assumes that bound (the
+    robust MAMPS of the README). 0: the exact world."""
     trainer: TrainerFlags = dataclasses.field(default_factory=lambda: trainer_flags("default", 3))
     resume: bool = False
     """Continue the run in --out from its last checkpoint (with the same flags)."""
@@ -106,6 +110,8 @@ def train_command(cmd: TrainCommand) -> Path:
     from mamps.maddpg.run import train
 
     fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
+    if cmd.disturbance != 0:
+        fields["disturbance"] = cmd.disturbance
     world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
     cfg = cmd.trainer.config()
     limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}

@@ -6,6 +6,8 @@ import dataclasses
 import math
 from typing import Any, Literal, get_args
 
+from mamps.disturbances import DISTURBANCE_MODES, DisturbanceMode
+
 PresetName = Literal["default", "paper"]
 PRESETS: tuple[str, ...] = get_args(PresetName)
 TrainShield = Literal["none", "naive", "mamps"]
@@ -75,6 +77,11 @@ class TrainConfig:
     """With a shield, the action a transition stores: "executed" or "proposed" (the policy's)."""
     intervention_weight: float = 0.0
     """With a shield, subtracted from an agent's reward on each step the backup replaced it."""
+    disturbance_mode: DisturbanceMode = "random"
+    """In a disturbed world (its `disturbance` D > 0, `mamps train --disturbance`), how the
+    slips of every collected and held-out step are drawn: "random" (uniform in each car's
+    disc of radius D v dt) or "adversarial" (each car pushed the full bound towards its
+    nearest robot or obstacle); see `mamps.disturbances`. Unused where D = 0."""
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
@@ -123,6 +130,11 @@ class TrainConfig:
             raise ValueError(
                 "learn_from and intervention_weight only apply when training under a shield; "
                 "pass shield='naive' or 'mamps' (--shield), or leave them at their defaults."
+            )
+        if self.disturbance_mode not in DISTURBANCE_MODES:
+            raise ValueError(
+                f"disturbance_mode={self.disturbance_mode!r} is invalid: choose one of "
+                f"{', '.join(DISTURBANCE_MODES)}."
             )
         if not 0 <= self.noise_std < math.inf:
             raise ValueError(f"noise_std={self.noise_std!r} must be a finite number >= 0.")

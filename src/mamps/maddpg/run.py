@@ -27,6 +27,7 @@ import numpy as np
 from jax import Array
 
 from mamps.cars import CarWorld
+from mamps.disturbances import Disturb, make_disturbance
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
@@ -65,18 +66,19 @@ LOG_EVERY = 10_000
 
 
 def make_evaluator(
-    world: CarWorld, shield: Any = None
+    world: CarWorld, shield: Any = None, disturb: Disturb | None = None
 ) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
     """A jitted `(actors, keys) -> EvalResult` over held-out episodes, under `shield`.
 
-    `train` passes the run's own shield (`training_shield`), so a run trained under a shield
-    is evaluated, and its best policy chosen, under that shield.
+    `train` passes the run's own shield (`training_shield`) and slips (`disturb`, in a
+    disturbed world), so a run trained under a shield is evaluated, and its best policy
+    chosen, under that shield and those slips.
     """
 
     @eqx.filter_jit
     def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
         policy = policy_from_actors(actors, world)
-        return jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield))(keys)
+        return jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield, disturb))(keys)
 
     return evaluate
 
@@ -269,7 +271,9 @@ def train(
     log = _Log(out, keep_until=int(state.env_steps) if resume else None)
     iteration, evaluate = (
         make_iteration(world, cfg),
-        make_evaluator(world, training_shield(world, cfg)),
+        make_evaluator(
+            world, training_shield(world, cfg), make_disturbance(world, cfg.disturbance_mode)
+        ),
     )
     keys = eval_keys(cfg.seed, cfg.eval_episodes)
     steps = int(state.env_steps)

@@ -19,7 +19,8 @@ import optax
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
-from mamps.episode import auto_reset, shielded_step
+from mamps.disturbances import make_disturbance
+from mamps.episode import DISTURBANCE_STREAM, auto_reset, shielded_step
 from mamps.maddpg import buffer as rb
 from mamps.maddpg.buffer import ReplayBuffer, Transitions
 from mamps.maddpg.config import TrainConfig
@@ -135,16 +136,20 @@ def _collect(
 
     Each step goes through `shielded_step`: under a shield the world executes the shielded
     actions, and the transition stores the executed or the proposed action (`learn_from`),
-    with `intervention_weight` charged for each replaced proposal.
+    with `intervention_weight` charged for each replaced proposal. In a disturbed world
+    (D > 0) every step slips by `cfg.disturbance_mode`'s draw, from a key of its own (an
+    undisturbed run draws exactly what it did before).
     """
     random_phase = state.env_steps < cfg.warmup_steps
     shield = training_shield(world, cfg)
+    disturb = make_disturbance(world, cfg.disturbance_mode)
 
     def one_world(s: CarState, k: Array) -> tuple[CarState, Transitions, Array, Array]:
         k_act, k_reset = jax.random.split(k)
         obs = world.observe(s)
         proposed = explore(state.nets, world, cfg, obs, k_act, random_phase)
-        nxt, info = shielded_step(world, shield, s, proposed)
+        slip = None if disturb is None else disturb(s, jax.random.fold_in(k, DISTURBANCE_STREAM))
+        nxt, info = shielded_step(world, shield, s, proposed, slip)
         rewards = world.reward(s, info.actions, nxt)
         stored = info.actions
         if shield is not None:
