@@ -9,9 +9,10 @@ the benchmark compare the JAX shield with it decision for decision.
   paper's (full braking, straight) or, with `backup_policy="swerve"`, our extension: steering
   fully away from the nearest robot or obstacle ahead while braking, fully, or at
   `swerve_decel_fraction` of max_accel while it steers at or below `swerve_slow_speed`; or
-  `backup_policy="committed"`: the swerve, except that a car whose last step steered at full
-  lock steers so again. Its states carry that memory as a fifth column (x, y, v, theta,
-  last steering), which `step` writes.
+  `backup_policy="committed"`: the swerve, except that a car whose last step executed the
+  backup's action at full lock steers so again. Its states carry that memory as a fifth
+  column (x, y, v, theta, last steering where that step was the backup's, else 0), which
+  `step` writes.
 - `is_recoverable`: Algorithm 2 line by line, with a leading batch axis so that many checks
   run at once. The safety test of step t is step safety (the segment from the previous state;
   for t = 0 the segment from the shield's current state), which is the paper's check at the
@@ -57,9 +58,11 @@ class Cars:
 
     # ---------------------------------------------------------------- dynamics f
 
-    def step(self, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """agents (..., N, 4) [x, y, v, theta] (committed: (..., N, 5), the last steering
-        fifth), actions (..., N, 2) [accel, steer]."""
+    def step(
+        self, agents: np.ndarray, actions: np.ndarray, obstacles: np.ndarray | None = None
+    ) -> np.ndarray:
+        """agents (..., N, 4) [x, y, v, theta] (committed: (..., N, 5), the memory fifth),
+        actions (..., N, 2) [accel, steer]; `obstacles` (..., M, 2): committed only."""
         actions = np.asarray(actions, F32)
         bad = ~np.all(np.isfinite(actions), axis=-1, keepdims=True)
         brake = np.array([-self.max_accel, 0.0], F32)
@@ -73,8 +76,10 @@ class Cars:
         out[..., 1] = y + v * np.sin(th) * dt
         out[..., 2] = np.clip(v + a * dt, F32(0), F32(self.max_speed))
         out[..., 3] = th + (v / F32(self.wheelbase)) * np.tan(steer) * dt
-        if self.backup_policy == "committed":
-            out[..., 4] = steer  # the executed steering: clipped, 0 for a non-finite action
+        if self.backup_policy == "committed":  # the executed steering where it was the backup's
+            backup = self.backup(agents, obstacles)
+            on_backup = (a == backup[..., 0]) & (steer == backup[..., 1])
+            out[..., 4] = np.where(on_backup, steer, F32(0))
         return out
 
     def backup(self, agents: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
@@ -186,7 +191,7 @@ def is_recoverable(
     for _t in range(horizon):
         eta_safe = eta_safe & world.safe_step(prev, x, obstacles)
         eta_rec = eta_rec | (eta_safe & world.stable(x, obstacles))
-        prev, x = x, world.step(x, world.backup(x, obstacles))
+        prev, x = x, world.step(x, world.backup(x, obstacles), obstacles)
     return eta_rec
 
 
@@ -210,7 +215,7 @@ def _simulated(
     """f^(pi_b)(x), with a non-finite learned action simulated as the backup."""
     finite = [bool(np.all(np.isfinite(u_hat[i]))) for i in range(len(b))]
     kept = [b[i] and finite[i] for i in range(len(b))]
-    return world.step(x, _pi_b(world, x, u_hat, kept, z))
+    return world.step(x, _pi_b(world, x, u_hat, kept, z), z)
 
 
 def _eta(

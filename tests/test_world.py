@@ -682,9 +682,9 @@ def test_backup_brakes_by_its_rule_and_steers_by_the_policy(backup: str) -> None
 
 
 def test_the_committed_backup_holds_a_full_lock_steering_and_else_swerves() -> None:
-    """A committed world's backup: a car whose last step steered at full lock (either way)
-    steers so again, any other steers as the swerve; it brakes by the swerve's rule; `step`
-    remembers the steering it executed (clipped; 0 for a non-finite action); under the backup
+    """A committed world's backup: a car whose memory holds a full lock (either way) steers
+    so again, any other steers as the swerve; it brakes by the swerve's rule; `step`
+    remembers the steering where the action executed was the backup's, else 0; under the backup
     a car's steering, once at full lock, never changes until it stops; a state without the
     memory is refused with a message that says what to do."""
     world = CarWorld(n_agents=5, n_obstacles=4, backup_policy="committed")
@@ -702,11 +702,17 @@ def test_the_committed_backup_holds_a_full_lock_steering_and_else_swerves() -> N
         got[..., 0], np.where(gentle, np.float32(-0.25), np.float32(-1.0))
     )
     assert ((got[..., 1] != want[..., 1]) & held).any()  # it does hold against the swerve
-    # step remembers the executed steering
+    # step remembers the steering where a car executed the backup's action (clipped), else 0:
+    # a policy's own full lock (car 0), a NaN action (2) or a near miss (4) do not commit
     one = index(states, 0)
-    actions = jnp.asarray([[0.5, 2.0], [0.5, -0.3], [np.nan, 0.2], [0.0, -9.0], [1.0, 0.0]])
+    backup = np.asarray(world.backup(one))
+    np.testing.assert_array_equal(backup[:, 1], np.float32([-lock, -lock, lock, lock, -lock]))
+    assert backup[1, 0] == -1.0
+    actions = jnp.asarray(
+        [[0.5, -2.0], [-1.0, -9.0], [np.nan, 0.2], backup[3], [-1.0, -lock * np.float32(0.999)]]
+    )
     np.testing.assert_array_equal(
-        world.step(one, actions).steer, np.float32([lock, -0.3, 0.0, -lock, 0.0])
+        world.step(one, actions).steer, np.float32([0.0, -lock, 0.0, lock, 0.0])
     )
     # along a backup rollout, a full-lock steering is held to the end
     moving = eqx.tree_at(lambda s: s.agents, one, one.agents.at[:, 2].set(world.max_speed))

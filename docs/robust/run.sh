@@ -41,14 +41,17 @@ for d in 0 0.01 0.02 0.05 0.1; do
     done
   done
 done
-# 3. A policy trained under the committed backup's shield (session 11: `mamps train --agents 4
-#    --obstacles 4 --shield mamps --backup committed --steps 120000 --seed 1`, its best_policy.eqx
-#    kept in docs/robust/4a4o_committed_s1/) under MAMPS with that backup, D2 = D.
-for d in 0 0.01 0.02 0.05 0.1; do
-  for mode in adversarial random; do
-    if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi
-    run "$out/trained_committed_${mode}_d_${d}.json" --policy "$out/4a4o_committed_s1" \
-      --disturbance "$d" --disturbance-mode "$mode"
+# 3. A policy trained under the committed backup's shield in a slipping world (session 12:
+#    `mamps train --agents 4 --obstacles 4 --shield mamps --backup committed --disturbance 0.01
+#    --steps 120000 --seed S`, the best checkpoint kept in docs/robust/4a4o_committed_d01/)
+#    under MAMPS with that backup, D2 = D.
+if [ -d "$out/4a4o_committed_d01" ]; then
+  for d in 0 0.01 0.02 0.05 0.1; do
+    for mode in adversarial random; do
+      if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi
+      run "$out/trained_robust_${mode}_d_${d}.json" --policy "$out/4a4o_committed_d01" \
+        --disturbance "$d" --disturbance-mode "$mode"
+    done
   done
-done
+fi
 echo done

@@ -1,6 +1,6 @@
 """Tables and the plot of the robust-MAMPS experiment, from the rows `docs/robust/run.sh` wrote.
 
-Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's three tables, writes
+Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's four tables, writes
 docs/robust/price.png).
 """
 
@@ -88,12 +88,14 @@ def price_table() -> tuple[str, dict]:
     return against_d(columns, series), series
 
 
-def trained_table(series: dict) -> str:
-    """The policy trained under the committed backup's shield, against D (D2 = D)."""
-    label = "committed, trained under it"
-    columns = [
-        (f"{mode} slips", "trained_committed", mode, label) for mode in ("adversarial", "random")
-    ]
+TRAINED = {"trained_robust": "committed, trained under it at D = 0.01"}
+"""The policies trained under the committed backup's shield (file stem: plotted label): in a
+world slipping by up to D = 0.01 (session 12)."""
+
+
+def trained_table(series: dict, stem: str) -> str:
+    """A policy trained under the committed backup's shield (`TRAINED`), against D (D2 = D)."""
+    columns = [(f"{mode} slips", stem, mode, TRAINED[stem]) for mode in ("adversarial", "random")]
     return against_d(columns, series)
 
 
@@ -122,5 +124,7 @@ if __name__ == "__main__":
     table, series = price_table()
     print(table)
     print()
-    print(trained_table(series))
+    for stem in TRAINED:
+        print(trained_table(series, stem))
+        print()
     print(f"\nwrote {plot(series)}")

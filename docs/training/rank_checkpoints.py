@@ -8,18 +8,20 @@ from `eval_keys(2026, 500)` (a stream neither training nor `mamps reproduce` dra
 under MAMPS with each checkpoint's own world (its backup), Pr(goal) with its 95% Wilson
 interval, Pr(stuck), Pr(safe) and the intervention rate; then the same episodes unshielded.
 A checkpoint trained in a disturbed world (`mamps train --disturbance D`) is ranked in it:
-its slips drawn as in its training (`disturbance_mode`), the shield assuming D.
+its slips drawn as in its training (`disturbance_mode`), the shield assuming D;
+`--disturbance D --disturbance-mode M` ranks every checkpoint in such a world instead.
 A folder stands for its `best_policy.eqx` and `policy.eqx`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from summarise import EPISODES, EVAL_SEED
 
-from mamps.disturbances import make_disturbance
+from mamps.disturbances import DISTURBANCE_MODES, make_disturbance
 from mamps.evaluate import wilson_interval
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.evaluation import eval_keys, evaluate_policy
@@ -44,6 +46,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("paths", nargs="+", help="checkpoint files or run folders")
     parser.add_argument("--episodes", type=int, default=EPISODES)
+    parser.add_argument("--disturbance", type=float, default=None, help="D for every file")
+    parser.add_argument("--disturbance-mode", choices=DISTURBANCE_MODES, default=None)
     args = parser.parse_args()
     keys = eval_keys(EVAL_SEED, args.episodes)
     print("| checkpoint | env steps | MAMPS Pr(goal) [95% CI] | Pr(stuck) | Pr(safe) "
@@ -52,8 +56,11 @@ def main() -> None:
     for path in candidates(args.paths):
         header, _ = ckpt.read_header(path)
         world = header.world_config()
+        if args.disturbance is not None:
+            world = dataclasses.replace(world, disturbance=args.disturbance)
+        mode = args.disturbance_mode or header.train_config().disturbance_mode
         policy = load_policy_file(path)
-        slips = make_disturbance(world, header.train_config().disturbance_mode)
+        slips = make_disturbance(world, mode)
         under = evaluate_policy(world, policy, keys, Shield(world, "mamps"), slips)
         free = evaluate_policy(world, policy, keys, disturb=slips)
         agents = args.episodes * world.n_agents

@@ -52,8 +52,9 @@ class CarState(eqx.Module):
     t: Array  # () int32: steps taken since reset
     invalid_action: Array  # (N,) bool: agent i sent a non-finite action on the last step
     slip: Array  # (N,) float32: bound on the distance of car i from (x, y) (0: known exactly)
-    steer: Array | None  # (N,) float32: car i's steering on its last step (0 after a reset),
-    # kept only by a world whose backup reads it (backup_policy="committed"); else None
+    steer: Array | None  # (N,) float32: car i's steering on its last step where that step
+    # executed the backup's action, else 0 (and after a reset); kept only by a world whose
+    # backup reads it (backup_policy="committed"), else None
 
     def __init__(
         self,
@@ -175,12 +176,13 @@ class CarWorld:
     "swerve" steers fully away from the nearest robot or obstacle ahead while it brakes, so
     a car stops turned away from what it was about to hit instead of facing it (a car that
     cannot reverse and stops facing an obstacle can never move again). "committed" is the
-    swerve, except that a car whose last step steered at full lock keeps that steering
-    until it stops (the state's `steer` remembers it): its steering then no longer depends
-    on the positions, so a shield assuming a slip bound (`disturbance` > 0) can trust its
-    rollouts where the swerve's would be uncertain (measured in the README's "Robust
-    MAMPS"). All stop within `recovery_horizon` and keep a car at rest at rest. The default
-    is "swerve" (measured in docs/shield.md); "brake" is the paper's."""
+    swerve, except that a car whose last step executed the backup's action at full lock
+    keeps that steering until it stops (the state's `steer` remembers it; a policy's own
+    full lock does not commit): its steering then no longer depends on the positions, so a
+    shield assuming a slip bound (`disturbance` > 0) can trust its rollouts where the
+    swerve's would be uncertain (measured in the README's "Robust MAMPS"). All stop within
+    `recovery_horizon` and keep a car at rest at rest. The default is "swerve" (measured in
+    docs/shield.md); "brake" is the paper's."""
     swerve_slow_speed: float = 1.0
     """At or below this speed the swerve, while it steers, brakes at only
     `swerve_decel_fraction` of max_accel, so that a slow car turns further before it stops."""
@@ -459,7 +461,10 @@ class CarWorld:
         """One Euler step of the kinematic bicycle; actions (N, 2) are [accel, steer].
 
         A non-finite action is replaced by the backup action (brake, straight) for that agent,
-        and `invalid_action` of the returned state says which agents sent one.
+        and `invalid_action` of the returned state says which agents sent one. A committed
+        world's step records in `steer` each car's steering where the (clipped) action it
+        executed is exactly `backup(state)`'s, and 0 where it is not: only the backup
+        commits, not a policy that steers at full lock.
 
         `disturbance` (N, 2), the slip w_i of each car, is added to the positions after the
         Euler update, each scaled down to the bound D v_i dt where it is longer (a non-finite
@@ -478,6 +483,11 @@ class CarWorld:
         actions = jnp.where(invalid[:, None], self._brake(), actions)
         accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
         steer = jnp.clip(actions[:, 1], -self.max_steer, self.max_steer)
+        memory = state.steer
+        if self.backup_policy == "committed":  # the backup's steering, where it was executed
+            backup = jax.lax.stop_gradient(self.backup(state))
+            on_backup = (accel == backup[:, 0]) & (steer == backup[:, 1])
+            memory = jnp.where(on_backup, steer, F32(0))
         # 2) integrate (explicit Euler, float32)
         agents = self._integrate(state.agents, accel, steer)
         # 3) the disturbance: a given slip moves the positions; none grows the predicted set
@@ -493,7 +503,7 @@ class CarWorld:
             t=state.t + 1,
             invalid_action=invalid,
             slip=slip,
-            steer=steer if self.backup_policy == "committed" else state.steer,
+            steer=memory,
         )
 
     def _slip_bound(self, state: CarState) -> Array:
@@ -608,8 +618,8 @@ class CarWorld:
         component > 0 in its own frame; turning left when it lies dead ahead), straight when
         nothing is ahead; full braking, except that a car at or below `swerve_slow_speed`
         that steers brakes at `swerve_decel_fraction` of it, turning further before it
-        stops. "committed": the swerve, but a car whose last step steered at full lock
-        (`state.steer` = +-max_steer, by the backup or by its policy) steers so again. The
+        stops. "committed": the swerve, but a car whose last step executed this backup's
+        action at full lock (`state.steer` = +-max_steer) steers so again. The
         speed falls every step either way, and a car at rest neither moves nor turns, so
         stable agents stay stable.
         """

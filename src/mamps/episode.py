@@ -94,6 +94,7 @@ class StepRecord(eqx.Module):
     reward: Array  # (N,) reward of the step
     iterations: Array  # () int: recoverability checks the shield spent
     certified: Array  # () bool: the shield verified the action leads to a recoverable state
+    steer: Array | None = None  # (N,) the state's steering memory after the step (committed)
 
 
 class Episode(eqx.Module):
@@ -137,6 +138,7 @@ def episode_fn(
                 reward=world.reward(state, info.actions, nxt),
                 iterations=info.iterations,
                 certified=info.certified,
+                steer=nxt.steer,
             )
             return nxt, record
 

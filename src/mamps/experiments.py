@@ -222,11 +222,9 @@ def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[f
     e = rng.integers(0, e_count, LATENCY_SAMPLES)
     t = rng.integers(0, t_count - 1, LATENCY_SAMPLES)
     steer = world.initial_steer((LATENCY_SAMPLES,))
-    if steer is not None:  # the steering of the step that led to each state (0 at the start)
-        acted = np.asarray(run.steps.actions, np.float32)[e, np.maximum(t - 1, 0)]
-        finite = np.all(np.isfinite(acted), axis=-1) & (t > 0)[:, None]  # as `step` reads it
-        last = np.clip(acted[..., 1], -world.max_steer, world.max_steer)
-        steer = jnp.asarray(np.where(finite, last, 0).astype(np.float32))
+    if steer is not None and run.steps.steer is not None:  # each state's memory (0 at t = 0)
+        memory = np.asarray(run.steps.steer, np.float32)[e, np.maximum(t - 1, 0)]
+        steer = jnp.asarray(np.where((t > 0)[:, None], memory, np.float32(0)))
     states = CarState(
         agents=jnp.asarray(agents[e, t]),
         goals=jnp.asarray(run.start.goals[e]),
