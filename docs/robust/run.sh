@@ -45,8 +45,9 @@ done
 #    `mamps train --agents 4 --obstacles 4 --shield mamps --backup committed --disturbance 0.01
 #    --steps 120000 --seed S`, the best checkpoint kept in docs/robust/4a4o_committed_d01/)
 #    under MAMPS with that backup, D2 = D.
+#    TRAINED_D="0 0.01" (say) runs only those D, so that two processes can share the block.
 if [ -d "$out/4a4o_committed_d01" ]; then
-  for d in 0 0.01 0.02 0.05 0.1; do
+  for d in ${TRAINED_D:-0 0.01 0.02 0.05 0.1}; do
     for mode in adversarial random; do
       if [ "$d" = 0 ] && [ "$mode" = random ]; then continue; fi
       run "$out/trained_robust_${mode}_d_${d}.json" --policy "$out/4a4o_committed_d01" \
