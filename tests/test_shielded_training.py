@@ -155,7 +155,8 @@ def test_disturbed_collection_slips_and_the_robust_shield_keeps_it_safe(crowded,
     data = buffers("slipping")
     assert _swept_safe(world, data).all()
     before, after = _states(world, data.obs), _states(world, data.next_obs)
-    replay = jax.vmap(world.step)(before, jnp.asarray(data.actions))  # the nominal step
+    # the nominal step (the swerve world's: the same motion, no steering memory to rebuild)
+    replay = jax.vmap(crowded.step)(before, jnp.asarray(data.actions))
     off = np.linalg.norm(
         np.asarray(after.agents)[..., :2] - np.asarray(replay.agents)[..., :2], axis=-1
     )
