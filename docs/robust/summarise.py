@@ -1,6 +1,6 @@
 """Tables and the plot of the robust-MAMPS experiment, from the rows `docs/robust/run.sh` wrote.
 
-Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's four tables, writes
+Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's three tables, writes
 docs/robust/price.png).
 """
 
