@@ -26,6 +26,12 @@ from mamps.options import flag_message
 from mamps.outputs import OutputExistsError, output_files, output_folder
 
 TINY_WORLD = CarWorld(n_agents=2, n_obstacles=1, arena_half_width=1.2, margin=0.03)
+TINY_TRAINER = [
+    *("--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4", "--buffer-size", "64"),
+    *("--n-envs", "2", "--rollout-steps", "4", "--updates-per-iter", "2", "--warmup-steps", "0"),
+    *("--eval-episodes", "2"),
+]
+"""`mamps train` flags of a trainer small enough to compile and run in seconds."""
 
 
 def refused(capsys, args: list[str], status: int = 2) -> str:
@@ -281,11 +287,17 @@ def test_a_checkpoint_keeps_its_world_but_its_safety_flags(capsys, tmp_path, pol
 @pytest.mark.slow
 def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsys):
     out = tmp_path / "run"
-    tiny = ["--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4"]
-    tiny += ["--buffer-size", "64", "--n-envs", "2", "--rollout-steps", "4"]
-    tiny += ["--updates-per-iter", "2", "--warmup-steps", "0", "--eval-episodes", "2"]
     args = ["train", "--agents", "2", "--obstacles", "1", "--arena-half-width", "1.2"]
-    args += ["--safety", "sampled", "--margin", "0.03", "--out", str(out), "--no-progress", *tiny]
+    args += [
+        "--safety",
+        "sampled",
+        "--margin",
+        "0.03",
+        "--out",
+        str(out),
+        "--no-progress",
+        *TINY_TRAINER,
+    ]
     main([*args, "--backup", "brake", "--steps", "16"])
     world = dataclasses.replace(TINY_WORLD, safety="sampled", backup_policy="brake")
     config = json.loads((out / "config.json").read_text())
@@ -304,11 +316,8 @@ def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsy
 @pytest.mark.slow
 def test_train_in_a_disturbed_world_under_the_robust_shield(tmp_path, capsys):
     out = tmp_path / "run"
-    tiny = ["--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4"]
-    tiny += ["--buffer-size", "64", "--n-envs", "2", "--rollout-steps", "4"]
-    tiny += ["--updates-per-iter", "2", "--warmup-steps", "0", "--eval-episodes", "2"]
     args = ["train", "--agents", "2", "--obstacles", "1", "--out", str(out), "--no-progress"]
-    args += [*tiny, "--backup", "committed", "--shield", "mamps", "--eval-every", "8"]
+    args += [*TINY_TRAINER, "--backup", "committed", "--shield", "mamps", "--eval-every", "8"]
     # refusals name their flags, before anything is compiled
     assert refused(capsys, [*args, "--disturbance", "-0.1"]).startswith("--disturbance -0.1 ")
     with pytest.raises(SystemExit) as exited:  # tyro's own refusal of a choice
