@@ -716,7 +716,10 @@ class CarWorld:
         return jnp.asarray(state.steer, F32)
 
     def _committed(self, state: CarState) -> Array:
-        """bool[N]: car i's last step steered at full lock, which the committed backup holds."""
+        """bool[N]: car i's memory holds a full lock, which the committed backup holds.
+
+        That is, its last step executed the backup's action, steering at full lock.
+        """
         return jnp.abs(self._memory(state)) == F32(self.max_steer)
 
     def recovers_within(self, state: CarState, steps: Array) -> Array:

@@ -110,8 +110,7 @@ def train_command(cmd: TrainCommand) -> Path:
     from mamps.maddpg.run import train
 
     fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
-    if cmd.disturbance != 0:
-        fields["disturbance"] = cmd.disturbance
+    fields["disturbance"] = cmd.disturbance
     world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
     cfg = cmd.trainer.config()
     limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}

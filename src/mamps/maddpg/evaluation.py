@@ -44,7 +44,6 @@ def evaluate_policy(
     world: CarWorld, policy: Policy, keys: Array, shield: Any = None, disturb: Disturb | None = None
 ) -> Outcomes:
     """Outcomes of one episode per key, all episodes vmapped in one compiled program."""
-    _check_disturb(world, disturb)
     return eqx.filter_jit(jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield, disturb)))(
         keys
     )

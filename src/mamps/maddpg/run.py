@@ -27,12 +27,18 @@ import numpy as np
 from jax import Array
 
 from mamps.cars import CarWorld
-from mamps.disturbances import Disturb, make_disturbance
+from mamps.disturbances import Disturb
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
 from mamps.maddpg.policy import policy_from_actors, save_policy
-from mamps.maddpg.train import TrainState, init_state, make_iteration, training_shield
+from mamps.maddpg.train import (
+    TrainState,
+    init_state,
+    make_iteration,
+    training_disturbance,
+    training_shield,
+)
 from mamps.outputs import output_folder
 
 COLUMNS = (
@@ -271,9 +277,7 @@ def train(
     log = _Log(out, keep_until=int(state.env_steps) if resume else None)
     iteration, evaluate = (
         make_iteration(world, cfg),
-        make_evaluator(
-            world, training_shield(world, cfg), make_disturbance(world, cfg.disturbance_mode)
-        ),
+        make_evaluator(world, training_shield(world, cfg), training_disturbance(world, cfg)),
     )
     keys = eval_keys(cfg.seed, cfg.eval_episodes)
     steps = int(state.env_steps)

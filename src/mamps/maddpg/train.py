@@ -19,7 +19,7 @@ import optax
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
-from mamps.disturbances import make_disturbance
+from mamps.disturbances import Disturb, make_disturbance
 from mamps.episode import DISTURBANCE_STREAM, auto_reset, shielded_step
 from mamps.maddpg import buffer as rb
 from mamps.maddpg.buffer import ReplayBuffer, Transitions
@@ -129,6 +129,11 @@ def training_shield(world: CarWorld, cfg: TrainConfig) -> Any:
     return Shield(world, method=cfg.shield)
 
 
+def training_disturbance(world: CarWorld, cfg: TrainConfig) -> Disturb | None:
+    """The slips a run's collection and held-out evaluations draw (None in an exact world)."""
+    return make_disturbance(world, cfg.disturbance_mode)
+
+
 def _collect(
     state: TrainState, world: CarWorld, cfg: TrainConfig, key: Array
 ) -> tuple[_Collect, Transitions]:
@@ -142,7 +147,7 @@ def _collect(
     """
     random_phase = state.env_steps < cfg.warmup_steps
     shield = training_shield(world, cfg)
-    disturb = make_disturbance(world, cfg.disturbance_mode)
+    disturb = training_disturbance(world, cfg)
 
     def one_world(s: CarState, k: Array) -> tuple[CarState, Transitions, Array, Array]:
         k_act, k_reset = jax.random.split(k)
