@@ -985,6 +985,40 @@ def test_eager_calls_run_one_compiled_program_with_the_traced_values() -> None:
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
+def test_car_state_is_a_record_that_jax_rebuilds_as_given() -> None:
+    """CarState (and ShieldInfo) are `mamps.records.record`s: C++-flattened, frozen, every
+    field a leaf, the slip default only where slip is omitted (never on a rebuild)."""
+    from mamps.shield import ShieldInfo
+
+    world = CarWorld(n_agents=3, n_obstacles=2, backup_policy="committed")
+    state = world.reset(jax.random.key(1))
+    leaves, treedef = jax.tree.flatten(state)
+    assert len(leaves) == 7 and "CarState" in str(treedef)
+    assert jax.tree.unflatten(treedef, leaves).steer is state.steer
+    # rebuilt with placeholders (what eqx.partition and eqx.tree_at do): kept as given
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    assert static.slip is None and static.agents is None and static.steer is None
+    back = eqx.combine(dynamic, static)
+    for a, b in zip(jax.tree.leaves(back), leaves, strict=True):
+        assert a is b
+    moved = eqx.tree_at(lambda s: s.agents, state, state.agents + 1)
+    np.testing.assert_array_equal(moved.slip, state.slip)
+    assert dataclasses.replace(state, t=jnp.int32(5)).t == 5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.t = jnp.int32(1)  # type: ignore[misc]
+    # omitted slip: zeros of the batch shape; a memoryless state has no steer leaf
+    batch = CarState(
+        jnp.zeros((2, 3, 4)), jnp.zeros((2, 3, 2)), jnp.zeros((2, 2, 2)), jnp.zeros(2, jnp.int32),
+        jnp.zeros((2, 3), bool),
+    )  # fmt: skip
+    assert batch.slip.shape == (2, 3) and batch.steer is None and len(jax.tree.leaves(batch)) == 6
+    info = ShieldInfo(
+        use_learned=jnp.ones(3, bool), recoverable=jnp.ones(3, bool),
+        certified=jnp.asarray(True), iterations=jnp.int32(1),
+    )  # fmt: skip
+    assert len(jax.tree.leaves(info)) == 4 and "ShieldInfo" in str(jax.tree.structure(info))
+
+
 def test_eager_calls_keep_the_input_errors() -> None:
     world = CarWorld(n_agents=2, n_obstacles=1)
     state = world.reset(jax.random.key(0))

@@ -11,7 +11,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import Literal, ParamSpec, TypeVar
+from typing import Any, Literal, ParamSpec, TypeVar
 
 import equinox as eqx
 import jax
@@ -20,6 +20,7 @@ import numpy as np
 from jax import Array
 
 from mamps.geometry import pairwise, segment_within, within
+from mamps.records import record
 
 F32 = jnp.float32
 P = ParamSpec("P")
@@ -34,11 +35,13 @@ BACKUP_POLICIES: tuple[str, ...] = ("brake", "swerve", "committed")
 SLIP_ROUNDING = 2.0**-20
 """Float32 rounding allowance per step and per metre of |x| + |y| in a disturbed world's
 predicted slip (see `CarWorld._slip_bound`); about 4 ulps."""
+_OMITTED: Any = object()  # CarState's slip, not given
 PLACEMENT_DENSITY = 0.5
 """Largest fraction of the arena that the exclusion discs may cover (checked in the config)."""
 
 
-class CarState(eqx.Module):
+@record
+class CarState:
     """The state of a car world. Frozen; update with `eqx.tree_at` or `CarWorld` methods.
 
     `slip` is zero for a state that is known (a reset, a stepped real world); a disturbed
@@ -63,21 +66,25 @@ class CarState(eqx.Module):
         obstacles: Array,
         t: Array,
         invalid_action: Array,
-        slip: Array | None = None,
+        slip: Array = _OMITTED,
         steer: Array | None = None,
     ) -> None:
-        """All fields by name; `slip` defaults to zeros (a known state), `steer` to None.
+        """All fields by name; `slip` omitted is zeros (a known state), `steer` None.
 
         None: no steering memory (`CarWorld.reset` and `make_state` give a committed world's
-        states zeros).
+        states zeros). Any other value is kept as given (JAX rebuilds states through here).
         """
-        self.agents = agents
-        self.goals = goals
-        self.obstacles = obstacles
-        self.t = t
-        self.invalid_action = invalid_action
-        self.slip = jnp.zeros(jnp.shape(agents)[:-1], F32) if slip is None else slip
-        self.steer = steer
+        if slip is _OMITTED:
+            slip = jnp.zeros(jnp.shape(agents)[:-1], F32)
+        self.__dict__.update(  # frozen: set once, here
+            agents=agents,
+            goals=goals,
+            obstacles=obstacles,
+            t=t,
+            invalid_action=invalid_action,
+            slip=slip,
+            steer=steer,
+        )
 
     @property
     def positions(self) -> Array:

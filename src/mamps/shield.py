@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from mamps.records import record
 from mamps.system import MultiAgentSystem, State, backup_step, recovers_within, step_checks
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
@@ -38,7 +39,8 @@ EXACT_MAX_AGENTS = 12
 """Largest N for `exact`: it checks all 2^N configurations at once (4096 rollouts at N=12)."""
 
 
-class ShieldInfo(eqx.Module):
+@record
+class ShieldInfo:
     """What the shield decided and why, for one state."""
 
     use_learned: Array  # (N,) bool: the configuration b; agent i keeps its proposed action

@@ -1,0 +1,33 @@
+"""`record`: frozen dataclasses that JAX flattens in C++, for the types on a call's hot path.
+
+`jax.jit` flattens every argument and unflattens every output on each call. An
+`equinox.Module` does so through Python callbacks; a dataclass registered with
+`jax.tree_util.register_dataclass` through JAX's C++ dataclass node. At batch 1 the
+difference is a measurable share of a shield decision: the README's loop with `CarState` and
+`ShieldInfo` as equinox Modules spent about 9 us per call more than with them as records
+(session 13, a /tmp script; `benchmarks/shield.py` measures the loop). Use `record` for the
+types that cross a jitted call's boundary at every step (the world's state, the shield's
+info); `equinox.Module` elsewhere (networks, loop carries, configurations).
+
+A record is frozen and compares by identity (`==` on two records of arrays has no single
+truth value); update it with `dataclasses.replace` or `eqx.tree_at`. JAX rebuilds a record
+through its `__init__` with every field by keyword, so a custom `__init__` must accept any
+value for every field (placeholders, None) and compute a default only for an omitted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TypeVar, dataclass_transform
+
+import jax
+
+T = TypeVar("T")
+
+
+@dataclass_transform(frozen_default=True, eq_default=False)
+def record(cls: type[T]) -> type[T]:
+    """`cls` as a frozen dataclass (its own `__init__` kept) and a JAX pytree of all fields."""
+    own_init = "__init__" in cls.__dict__
+    cls = dataclasses.dataclass(frozen=True, eq=False, init=not own_init)(cls)
+    return jax.tree_util.register_dataclass(cls)
