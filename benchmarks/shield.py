@@ -272,6 +272,43 @@ def readme_loop(episodes: int) -> dict[str, np.ndarray]:
     return out
 
 
+def pytree_costs(world: CarWorld, calls: int) -> tuple[tuple[float, float], ...]:
+    """Median us to flatten and to rebuild a `CarState` (a `mamps.records.record`) and the
+    same fields as an `equinox.Module` (what `CarState` was until session 13), interleaved.
+
+    jit does both for every argument and output of every call (the README loop's shield call
+    flattens a state and rebuilds a `ShieldInfo`)."""
+    import equinox as eqx
+
+    class ModuleState(eqx.Module):
+        agents: jax.Array
+        goals: jax.Array
+        obstacles: jax.Array
+        t: jax.Array
+        invalid_action: jax.Array
+        slip: jax.Array
+        steer: jax.Array | None
+
+    state = world.reset(jax.random.key(0))
+    module = ModuleState(*(getattr(state, f.name) for f in dataclasses.fields(state)))
+    timed: dict[str, Any] = {}
+    for name, tree in (("record", state), ("module", module)):
+        leaves, treedef = jax.tree.flatten(tree)
+        timed[f"{name} flatten"] = lambda tree=tree: jax.tree.flatten(tree)
+        timed[f"{name} rebuild"] = lambda t=treedef, x=leaves: jax.tree.unflatten(t, x)
+    us: dict[str, list[float]] = {k: [] for k in timed}
+    for _ in range(10 * calls):
+        for key, fn in timed.items():
+            t0 = time.perf_counter()
+            fn()
+            us[key].append(time.perf_counter() - t0)
+    med = {k: float(np.median(v)) * 1e6 for k, v in us.items()}
+    return (med["record flatten"], med["record rebuild"]), (
+        med["module flatten"],
+        med["module rebuild"],
+    )
+
+
 README_PATHS: dict[str, dict[str, str]] = {
     "`import mamps` defaults": {},
     "MAMPS_SMALL_LOOP_BYTES=0": {"MAMPS_SMALL_LOOP_BYTES": "0"},
@@ -439,6 +476,11 @@ def main() -> None:
         note = f"without the fast paths {slow:.1f} ({slow / fast:.2f}x)"
         table.add(f"README loop's states replayed, fresh interpreter, {path} (us)",
                   f"{fast:.1f}", "", note)  # fmt: skip
+    record_us, module_us = pytree_costs(world4, args.calls)
+    table.add("a CarState crossing a call: flatten / rebuild (us)",
+              f"{record_us[0]:.2f} / {record_us[1]:.2f}", "",
+              f"as an equinox.Module of the same fields: {module_us[0]:.2f} / "
+              f"{module_us[1]:.2f}")  # fmt: skip
     loop_states, loop_proposed = readme_loop_states(world4, episodes=3)
     table.add("README loop's states: the work of a decision", "", "",
               rollout_work(world4, loop_states, loop_proposed))  # fmt: skip

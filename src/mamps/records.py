@@ -1,13 +1,14 @@
 """`record`: frozen dataclasses that JAX flattens in C++, for the types on a call's hot path.
 
 `jax.jit` flattens every argument and unflattens every output on each call. An
-`equinox.Module` does so through Python callbacks; a dataclass registered with
-`jax.tree_util.register_dataclass` through JAX's C++ dataclass node. At batch 1 the
-difference is a measurable share of a shield decision: the README's loop with `CarState` and
-`ShieldInfo` as equinox Modules spent about 9 us per call more than with them as records
-(session 13, a /tmp script; `benchmarks/shield.py` measures the loop). Use `record` for the
-types that cross a jitted call's boundary at every step (the world's state, the shield's
-info); `equinox.Module` elsewhere (networks, loop carries, configurations).
+`equinox.Module` is flattened through Python callbacks; a dataclass registered with
+`jax.tree_util.register_dataclass` through JAX's C++ dataclass node (both are rebuilt
+through Python). At batch 1 that is a measurable share of a shield decision: flattening a
+`CarState` took 3.0 us as a Module and 1.2 us as a record (benchmarks/shield.py), and the
+README's loop about 4 us less per call with `CarState` and `ShieldInfo` as records (session
+13, README "Shielding any policy"). Use `record` for the types that cross a jitted call's boundary at every step (the
+world's state, the shield's info); `equinox.Module` elsewhere (networks, loop carries,
+configurations).
 
 A record is frozen and compares by identity (`==` on two records of arrays has no single
 truth value); update it with `dataclasses.replace` or `eqx.tree_at`. JAX rebuilds a record
