@@ -1,19 +1,21 @@
 """Where the shipped shield-trained policies still get stuck under MAMPS, and how.
 
 Run from the repository root: `.venv/bin/python docs/liveness/diagnose_stuck.py [--episodes
-200] [--seed 7]`. For each setting it runs the shipped shield-trained policy under MAMPS in
+200] [--seed 7] [--settings 4A4O,...] [--swerve SLOW,FRACTION]`. For each setting it runs the shipped shield-trained policy under MAMPS in
 its own world (the default swerve backup) on `episode_keys(seed, episodes)`, takes the
 stuck agents (never at the goal, at rest for the last `STUCK_STEPS` steps, the `pr_stuck` of
 `mamps evaluate`) and describes their last state: the nearest other car or obstacle, by its
 gap (centre distance minus the clearance) and its bearing from the car's heading; whether
 that car is stuck too (two cars holding each other); the goal's bearing; and the approach
 (the last step at which the car moved, its top speed over the 40 steps before it).
-Prints one markdown row per setting.
+`--swerve` runs the same policies with other swerve braking parameters. Prints one markdown
+row per setting, with its Pr(goal).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 
@@ -31,9 +33,15 @@ def wrapped(angle: np.ndarray) -> np.ndarray:
     return np.degrees((angle + np.pi) % (2 * np.pi) - np.pi)
 
 
-def diagnose(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
-    """The markdown row of one setting."""
+def diagnose(
+    n_agents: int, n_obstacles: int, episodes: int, seed: int, swerve: tuple[float, float] | None
+) -> str:
+    """The markdown row of one setting (`swerve`: the backup's slow speed and fraction)."""
     world = shipped_world(n_agents, n_obstacles, shielded=True)
+    if swerve is not None:
+        world = dataclasses.replace(
+            world, swerve_slow_speed=swerve[0], swerve_decel_fraction=swerve[1]
+        )
     actors = load_policy(n_agents, n_obstacles, shielded=True)
 
     def policy(state, key):  # noqa: ANN001, ANN202, ARG001 (deterministic actors)
@@ -70,7 +78,9 @@ def diagnose(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
         )
     count = int(stuck.sum())
     if not count:
-        return f"| {n_agents}A{n_obstacles}O | 0 of {stuck.size} | | | | | | |"
+        return (
+            f"| {n_agents}A{n_obstacles}O | 0 of {stuck.size} | | | | | | | {reached.mean():.3f} |"
+        )
     gaps_mm = np.asarray(gaps) * 1e3
     bearing = np.abs(np.asarray(bearings))
     p10, p50, p90 = np.percentile(last_moves, [10, 50, 90])
@@ -81,7 +91,7 @@ def diagnose(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
         f"/ {np.mean(bearing >= 90):.2f} "
         f"| {np.mean(car_nearest):.2f} ({np.mean(mutual):.2f}) "
         f"| {np.median(np.abs(goal_bearings)):.0f} "
-        f"| {p10:.0f} / {p50:.0f} / {p90:.0f} | {np.median(peaks):.3f} |"
+        f"| {p10:.0f} / {p50:.0f} / {p90:.0f} | {np.median(peaks):.3f} | {reached.mean():.3f} |"
     )
 
 
@@ -90,16 +100,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--settings", default="3A3O,3A4O,4A3O,4A4O", help="e.g. 4A4O,3A4O")
+    parser.add_argument(
+        "--swerve",
+        default=None,
+        help="SLOW,FRACTION: the swerve's swerve_slow_speed and swerve_decel_fraction "
+        "(default: each policy's world's)",
+    )
     args = parser.parse_args()
+    swerve = None if args.swerve is None else tuple(map(float, args.swerve.split(",")))
+    if swerve is not None and len(swerve) != 2:
+        parser.error("--swerve takes SLOW,FRACTION")
+    wanted = args.settings.upper().split(",")
+    unknown = set(wanted) - {f"{a}A{o}O" for a, o in SETTINGS}
+    if unknown:
+        parser.error(f"--settings: unknown {', '.join(sorted(unknown))}")
     print(
         "| setting | stuck agents | gap to the nearest, median mm (share < 10 mm) "
         "| nearest at abs. bearing < 30 / 30-90 / >= 90 deg | nearest is a car (stuck too) "
         "| goal abs. bearing, median deg | last moving step p10 / p50 / p90 "
-        f"| top speed over the {APPROACH_STEPS} steps before, median |"
+        f"| top speed over the {APPROACH_STEPS} steps before, median | Pr(goal) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for n_agents, n_obstacles in SETTINGS:
-        print(diagnose(n_agents, n_obstacles, args.episodes, args.seed), flush=True)
+        if f"{n_agents}A{n_obstacles}O" in wanted:
+            row = diagnose(n_agents, n_obstacles, args.episodes, args.seed, swerve)  # type: ignore[arg-type]
+            print(row, flush=True)
 
 
 if __name__ == "__main__":
