@@ -1,15 +1,15 @@
 """Where the shipped shield-trained policies still get stuck under MAMPS, and how.
 
 Run from the repository root: `.venv/bin/python docs/liveness/diagnose_stuck.py [--episodes
-200] [--seed 7] [--settings 4A4O,...] [--swerve SLOW,FRACTION]`. For each setting it runs the shipped shield-trained policy under MAMPS in
-its own world (the default swerve backup) on `episode_keys(seed, episodes)`, takes the
-stuck agents (never at the goal, at rest for the last `STUCK_STEPS` steps, the `pr_stuck` of
-`mamps evaluate`) and describes their last state: the nearest other car or obstacle, by its
-gap (centre distance minus the clearance) and its bearing from the car's heading; whether
-that car is stuck too (two cars holding each other); the goal's bearing; and the approach
-(the last step at which the car moved, its top speed over the 40 steps before it).
-`--swerve` runs the same policies with other swerve braking parameters. Prints one markdown
-row per setting, with its Pr(goal).
+200] [--seed 7] [--settings 4A4O,...] [--swerve SLOW,FRACTION]`. For each setting it runs
+the shipped shield-trained policy under MAMPS in its own world (the default swerve backup)
+on `episode_keys(seed, episodes)`, takes the stuck agents (never at the goal, at rest for
+the last `STUCK_STEPS` steps, the `pr_stuck` of `mamps evaluate`) and describes their last
+state: the nearest other car or obstacle, by its gap (centre distance minus the clearance)
+and its bearing from the car's heading; whether that car is stuck too (two cars holding each
+other); the goal's bearing; and the approach (the last step at which the car moved, its top
+speed over the 40 steps before it). `--swerve` runs the same policies with other swerve
+braking parameters. Prints one markdown row per setting, with its Pr(goal).
 """
 
 from __future__ import annotations

@@ -1,0 +1,94 @@
+"""How many cars start where no safe path leads away, and what becomes of them.
+
+Run from the repository root: `.venv/bin/python docs/liveness/trapped_starts.py [--episodes
+200] [--seed 7]`. For each setting it takes the start states of `episode_keys(seed,
+episodes)` (`CarWorld.reset`, the paper's placement) and marks the cars that have no way out
+from an obstacle alone: neither the straight path ahead (15 cm) nor either full-lock quarter
+turn keeps the clearance from the obstacles (`escape_prototype.Escape.escape` with the other
+cars moved far away, so a car that only another car blocks is not counted: that car may
+move). A car that cannot reverse and is hemmed in like this cannot pass the obstacle without
+touching it. Then it runs the shipped shield-trained policy on those episodes under MAMPS and
+unshielded and prints, per setting, what became of the marked cars and how much of the
+shielded cars' misses they are; the last columns compare Pr(goal) over the unmarked cars.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from escape_prototype import Escape
+from jax import Array
+
+from mamps import CarState, Shield
+from mamps.episode import STUCK_STEPS, episode_keys, run_episodes
+from mamps.maddpg.policy import load_policy, shipped_world
+
+SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
+FAR = 1e3
+"""Where the other cars are moved to when only the obstacles are asked about (m)."""
+
+
+def hemmed_in(world: Escape, state: CarState) -> Array:
+    """bool[N]: car i has no way out from the obstacles alone (the others moved away)."""
+    n = world.n_agents
+    away = FAR + 10.0 * jnp.arange(n, dtype=jnp.float32)[:, None]  # far apart, too
+
+    def alone(i: int) -> Array:
+        agents = state.agents.at[:, :2].set(away).at[i].set(state.agents[i])
+        return ~world.escape(dataclasses.replace(state, agents=agents))[i]
+
+    return jnp.stack([alone(i) for i in range(n)])
+
+
+def row(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
+    """The markdown row of one setting."""
+    world = shipped_world(n_agents, n_obstacles, shielded=True)
+    escape = Escape(**{f.name: getattr(world, f.name) for f in dataclasses.fields(world)})
+    actors = load_policy(n_agents, n_obstacles, shielded=True)
+
+    def policy(state: CarState, key: Array) -> Array:  # noqa: ARG001 (deterministic)
+        return actors(world.observe(state))
+
+    keys = episode_keys(seed, episodes)
+    outcome = {}
+    for name, shield in (("mamps", Shield(world, "mamps")), ("none", None)):
+        run = run_episodes(world, policy, shield, keys)
+        reached = run.steps.reached.any(axis=1) | run.start_reached
+        stuck = ~reached & (run.steps.agents[..., 2][:, -STUCK_STEPS:] == 0).all(axis=1)
+        outcome[name] = (reached, stuck, run.steps.safe.all(axis=1))
+    marked = np.asarray(jax.vmap(lambda s: hemmed_in(escape, s))(run.start))
+    reached, stuck, _ = outcome["mamps"]
+    free_reached, _, free_safe = outcome["none"]
+    free = ~marked
+    return (
+        f"| {n_agents}A{n_obstacles}O | {marked.sum()} of {marked.size} ({marked.mean():.3f}) "
+        f"| {reached[marked].mean():.2f} / {stuck[marked].mean():.2f} "
+        f"| {free_reached[marked].mean():.2f} / {free_safe[marked].mean():.2f} "
+        f"| {(stuck & marked).sum()} of {stuck.sum()} | {(~reached & marked).sum()} of "
+        f"{(~reached).sum()} | {reached.mean():.3f} / {free_reached.mean():.3f} "
+        f"| {reached[free].mean():.3f} / {free_reached[free].mean():.3f} |"
+    )
+
+
+def main() -> None:
+    """Every setting's row, under one header."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args()
+    print(
+        "| setting | hemmed in at the start | of them under MAMPS: reached / stuck "
+        "| of them unshielded: reached / safe | of MAMPS's stuck | of MAMPS's unreached "
+        "| Pr(goal) MAMPS / unshielded, all cars | the same, the other cars |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for n_agents, n_obstacles in SETTINGS:
+        print(row(n_agents, n_obstacles, args.episodes, args.seed), flush=True)
+
+
+if __name__ == "__main__":
+    main()
