@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from mamps import Shield
-from mamps.episode import STUCK_STEPS, episode_keys, run_episodes
+from mamps.episode import episode_keys, outcomes, run_episodes
 from mamps.maddpg.policy import load_policy, shipped_world
 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
@@ -50,8 +50,8 @@ def diagnose(
     run = run_episodes(world, policy, Shield(world, "mamps"), episode_keys(seed, episodes))
     agents = run.steps.agents  # (E, T, N, 4)
     speed = agents[..., 2]
-    reached = run.steps.reached.any(axis=1) | run.start_reached
-    stuck = ~reached & (speed[:, -STUCK_STEPS:] == 0).all(axis=1)
+    out = outcomes(run)
+    reached, stuck = np.asarray(out.reached), np.asarray(out.stuck)
     clearance = np.asarray(
         [world.agent_clearance] * n_agents + [world.obstacle_clearance] * n_obstacles
     )

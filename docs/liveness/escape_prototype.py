@@ -30,11 +30,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from common import outcome_cells
 from jax import Array
 
 from mamps import CarState, CarWorld, Shield
 from mamps.cars import F32
-from mamps.episode import STUCK_STEPS, episode_keys, run_episodes
+from mamps.episode import episode_keys, run_episodes
 from mamps.geometry import segment_within
 from mamps.maddpg.policy import load_policy_file, shipped_policy_path, shipped_world
 
@@ -133,15 +134,7 @@ def evaluate(path: Path, world: CarWorld, episodes: int) -> None:
 
     for name, shield in (("MAMPS", Shield(world, "mamps")), ("Prefer", Prefer(world))):
         run = run_episodes(world, policy, shield, episode_keys(7, episodes))
-        speed = run.steps.agents[..., 2]
-        reached = run.steps.reached.any(axis=1) | run.start_reached
-        stuck = ~reached & (speed[:, -STUCK_STEPS:] == 0).all(axis=1)
-        print(
-            f"| {path} | {name} | {reached.mean():.3f} | {stuck.mean():.3f} "
-            f"| {run.steps.safe.all(axis=1).mean():.3f} | {run.steps.certified.mean():.3f} "
-            f"| {1 - run.steps.use_learned.mean():.3f} |",
-            flush=True,
-        )
+        print(f"| {path} | {name} | {outcome_cells(run)} |", flush=True)
 
 
 def main() -> None:

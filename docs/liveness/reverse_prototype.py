@@ -25,11 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
+from common import outcome_cells
 from jax import Array
 
 from mamps import CarState, CarWorld, Shield
 from mamps.cars import F32
-from mamps.episode import STUCK_STEPS, episode_keys, run_episodes
+from mamps.episode import episode_keys, run_episodes
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.policy import load_policy_file, shipped_policy_path, shipped_world
 from mamps.maddpg.run import train
@@ -71,15 +73,8 @@ def evaluate(path: Path, episodes: int) -> None:
             return actors(world.observe(state))
 
         run = run_episodes(world, policy, Shield(world, "mamps"), episode_keys(7, episodes))
-        speed = run.steps.agents[..., 2]
-        reached = run.steps.reached.any(axis=1) | run.start_reached
-        stuck = ~reached & (speed[:, -STUCK_STEPS:] == 0).all(axis=1)
-        print(
-            f"| {path} | {name} | {reached.mean():.3f} | {stuck.mean():.3f} "
-            f"| {run.steps.safe.all(axis=1).mean():.3f} | {run.steps.certified.mean():.3f} "
-            f"| {(speed < 0).mean():.3f} |",
-            flush=True,
-        )
+        reversing = np.mean(run.steps.agents[..., 2] < 0)
+        print(f"| {path} | {name} | {outcome_cells(run)} | {reversing:.3f} |", flush=True)
 
 
 def main() -> None:
@@ -95,8 +90,11 @@ def main() -> None:
         world = Reverse(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(plain)})
         train(world, TrainConfig(shield="mamps", total_steps=120000, seed=2), args.train)
         paths.append(args.train / "best_policy.eqx")
-    print("| policy | world | Pr(goal) | Pr(stuck) | Pr(safe) | certified | reversing steps |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| policy | world | Pr(goal) | Pr(stuck) | Pr(safe) | certified | backup frac. "
+        "| reversing steps |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for path in paths:
         evaluate(path, args.episodes)
 

@@ -24,7 +24,7 @@ from escape_prototype import Escape
 from jax import Array
 
 from mamps import CarState, Shield
-from mamps.episode import STUCK_STEPS, episode_keys, run_episodes
+from mamps.episode import episode_keys, outcomes, run_episodes
 from mamps.maddpg.policy import load_policy, shipped_world
 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
@@ -57,9 +57,8 @@ def row(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
     outcome = {}
     for name, shield in (("mamps", Shield(world, "mamps")), ("none", None)):
         run = run_episodes(world, policy, shield, keys)
-        reached = run.steps.reached.any(axis=1) | run.start_reached
-        stuck = ~reached & (run.steps.agents[..., 2][:, -STUCK_STEPS:] == 0).all(axis=1)
-        outcome[name] = (reached, stuck, run.steps.safe.all(axis=1))
+        out = outcomes(run)
+        outcome[name] = (np.asarray(out.reached), np.asarray(out.stuck), np.asarray(out.safe))
     marked = np.asarray(jax.vmap(lambda s: hemmed_in(escape, s))(run.start))
     reached, stuck, _ = outcome["mamps"]
     free_reached, _, free_safe = outcome["none"]
