@@ -1,7 +1,7 @@
 """Prototype, not part of the library: a shield that prefers resting states with a way out.
 
 Run from the repository root: `.venv/bin/python docs/liveness/escape_prototype.py
-[--episodes 200] [--settings 4A4O,...] [--train OUT]`.
+[--episodes 200] [--settings 4A4O,...] [--policy FILE ...] [--train OUT]`.
 
 The residual deadlocks (docs/shield.md, "What is left stuck") are cars stopped within a
 millimetre of the clearance with the nearest object less than 90 degrees off the heading: a
@@ -143,6 +143,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--settings", default="4A4O")
     parser.add_argument("--train", type=Path, default=None, help="train 4A4O into this folder")
+    parser.add_argument("--policy", type=Path, nargs="*", default=[], help="4A4O files, too")
     args = parser.parse_args()
     print("| policy | shield | Pr(goal) | Pr(stuck) | Pr(safe) | certified | backup frac. |")
     print("|---|---|---|---|---|---|---|")
@@ -150,6 +151,8 @@ def main() -> None:
         n_agents, n_obstacles = int(setting[0]), int(setting[2])
         world = shipped_world(n_agents, n_obstacles, shielded=True)
         evaluate(shipped_policy_path(n_agents, n_obstacles, shielded=True), world, args.episodes)
+    for path in args.policy:
+        evaluate(path, shipped_world(4, 4, shielded=True), args.episodes)
     if args.train is not None:
         from mamps.maddpg import run as runner
         from mamps.maddpg import train as trainer
