@@ -1,10 +1,23 @@
-"""What the liveness scripts share: a batch of episodes' outcomes as a markdown row's cells."""
+"""What the liveness scripts share: the settings, a markdown table, a batch's outcome cells."""
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 
 from mamps.episode import Episode, outcomes
+
+SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
+"""The paper's settings, (agents, obstacles)."""
+
+
+def print_table(columns: list[str], rows: Iterable[str]) -> None:
+    """A markdown table: the header of `columns`, then each row as it is computed."""
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for row in rows:
+        print(row, flush=True)
 
 
 def outcome_cells(run: Episode) -> str:

@@ -18,12 +18,12 @@ import argparse
 import dataclasses
 
 import numpy as np
+from common import SETTINGS, print_table
 
 from mamps import Shield
 from mamps.episode import episode_keys, outcomes, run_episodes
 from mamps.maddpg.policy import load_policy, shipped_world
 
-SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 APPROACH_STEPS = 40
 """Steps before the final stop over which the approach speed is taken."""
 
@@ -52,6 +52,7 @@ def diagnose(
     speed = agents[..., 2]
     out = outcomes(run)
     reached, stuck = np.asarray(out.reached), np.asarray(out.stuck)
+    totals = f"{out.pr_goal:.3f} | {out.pr_safe:.3f}"
     clearance = np.asarray(
         [world.agent_clearance] * n_agents + [world.obstacle_clearance] * n_obstacles
     )
@@ -91,7 +92,7 @@ def diagnose(
         f"/ {np.mean(bearing >= 90):.2f} "
         f"| {np.mean(car_nearest):.2f} ({np.mean(mutual):.2f}) "
         f"| {np.median(np.abs(goal_bearings)):.0f} "
-        f"| {p10:.0f} / {p50:.0f} / {p90:.0f} | {np.median(peaks):.3f} | {reached.mean():.3f} |"
+        f"| {p10:.0f} / {p50:.0f} / {p90:.0f} | {np.median(peaks):.3f} | {totals} |"
     )
 
 
@@ -115,17 +116,23 @@ def main() -> None:
     unknown = set(wanted) - {f"{a}A{o}O" for a, o in SETTINGS}
     if unknown:
         parser.error(f"--settings: unknown {', '.join(sorted(unknown))}")
-    print(
-        "| setting | stuck agents | gap to the nearest, median mm (share < 10 mm) "
-        "| nearest at abs. bearing < 30 / 30-90 / >= 90 deg | nearest is a car (stuck too) "
-        "| goal abs. bearing, median deg | last moving step p10 / p50 / p90 "
-        f"| top speed over the {APPROACH_STEPS} steps before, median | Pr(goal) |"
+    columns = [
+        "setting",
+        "stuck agents",
+        "gap to the nearest, median mm (share < 10 mm)",
+        "nearest at abs. bearing < 30 / 30-90 / >= 90 deg",
+        "nearest is a car (stuck too)",
+        "goal abs. bearing, median deg",
+        "last moving step p10 / p50 / p90",
+        f"top speed over the {APPROACH_STEPS} steps before, median",
+        "Pr(goal)",
+        "Pr(safe)",
+    ]
+    chosen = [(a, o) for a, o in SETTINGS if f"{a}A{o}O" in wanted]
+    print_table(
+        columns,
+        (diagnose(a, o, args.episodes, args.seed, swerve) for a, o in chosen),  # type: ignore[arg-type]
     )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n_agents, n_obstacles in SETTINGS:
-        if f"{n_agents}A{n_obstacles}O" in wanted:
-            row = diagnose(n_agents, n_obstacles, args.episodes, args.seed, swerve)  # type: ignore[arg-type]
-            print(row, flush=True)
 
 
 if __name__ == "__main__":

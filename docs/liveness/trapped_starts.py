@@ -20,6 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import SETTINGS, print_table
 from escape_prototype import Escape
 from jax import Array
 
@@ -27,7 +28,6 @@ from mamps import CarState, Shield
 from mamps.episode import episode_keys, outcomes, run_episodes
 from mamps.maddpg.policy import load_policy, shipped_world
 
-SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 FAR = 1e3
 """Where the other cars are moved to when only the obstacles are asked about (m)."""
 
@@ -60,16 +60,17 @@ def row(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
         out = outcomes(run)
         outcome[name] = (np.asarray(out.reached), np.asarray(out.stuck), np.asarray(out.safe))
     marked = np.asarray(jax.vmap(lambda s: hemmed_in(escape, s))(run.start))
-    reached, stuck, _ = outcome["mamps"]
-    free_reached, _, free_safe = outcome["none"]
-    free = ~marked
+    reached, stuck, safe = outcome["mamps"]
+    bare_reached, _, bare_safe = outcome["none"]  # unshielded
+    others = ~marked
     return (
         f"| {n_agents}A{n_obstacles}O | {marked.sum()} of {marked.size} ({marked.mean():.3f}) "
         f"| {reached[marked].mean():.2f} / {stuck[marked].mean():.2f} "
-        f"| {free_reached[marked].mean():.2f} / {free_safe[marked].mean():.2f} "
+        f"| {bare_reached[marked].mean():.2f} / {bare_safe[marked].mean():.2f} "
         f"| {(stuck & marked).sum()} of {stuck.sum()} | {(~reached & marked).sum()} of "
-        f"{(~reached).sum()} | {reached.mean():.3f} / {free_reached.mean():.3f} "
-        f"| {reached[free].mean():.3f} / {free_reached[free].mean():.3f} |"
+        f"{(~reached).sum()} | {reached.mean():.3f} / {bare_reached.mean():.3f} "
+        f"| {reached[others].mean():.3f} / {bare_reached[others].mean():.3f} "
+        f"| {safe.mean():.3f} / {bare_safe.mean():.3f} |"
     )
 
 
@@ -79,14 +80,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
-    print(
-        "| setting | hemmed in at the start | of them under MAMPS: reached / stuck "
-        "| of them unshielded: reached / safe | of MAMPS's stuck | of MAMPS's unreached "
-        "| Pr(goal) MAMPS / unshielded, all cars | the same, the other cars |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    for n_agents, n_obstacles in SETTINGS:
-        print(row(n_agents, n_obstacles, args.episodes, args.seed), flush=True)
+    columns = [
+        "setting",
+        "hemmed in at the start",
+        "of them under MAMPS: reached / stuck",
+        "of them unshielded: reached / safe",
+        "of MAMPS's stuck",
+        "of MAMPS's unreached",
+        "Pr(goal) MAMPS / unshielded, all cars",
+        "the same, the other cars",
+        "Pr(safe) MAMPS / unshielded, all cars",
+    ]
+    print_table(columns, (row(a, o, args.episodes, args.seed) for a, o in SETTINGS))
 
 
 if __name__ == "__main__":

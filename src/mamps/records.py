@@ -12,8 +12,9 @@ boundary at every step (the world's state, the shield's info); `equinox.Module` 
 
 A record is frozen and compares by identity (`==` on two records of arrays has no single
 truth value); update it with `dataclasses.replace` or `eqx.tree_at`. JAX rebuilds a record
-through its `__init__` with every field by keyword, so a custom `__init__` must accept any
-value for every field (placeholders, None) and compute a default only for an omitted one.
+through its `__init__`, passing every field by keyword, sometimes with placeholders or None
+in place of arrays. A custom `__init__` must therefore store what it is given and compute a
+default only for an argument that was left out (as `CarState`'s slip does).
 """
 
 from __future__ import annotations
