@@ -23,7 +23,8 @@ def print_table(columns: list[str], rows: Iterable[str]) -> None:
 def outcome_cells(run: Episode) -> str:
     """`Pr(goal) | Pr(stuck) | Pr(safe) | certified | backup frac.` of a batch of episodes."""
     out = outcomes(run)
-    return (
-        f"{out.pr_goal:.3f} | {out.pr_stuck:.3f} | {out.pr_safe:.3f} "
-        f"| {np.mean(run.steps.certified):.3f} | {out.intervention_rate:.3f}"
-    )
+    # NumPy's float64 means, as every table here (jnp's float32 means round differently at
+    # a count like 746 of 800, 0.9325)
+    pr = [np.mean(np.asarray(x)) for x in (out.reached, out.stuck, out.safe, run.steps.certified)]
+    backup = np.mean(np.asarray(out.backup_steps)) / out.n_steps
+    return f"{pr[0]:.3f} | {pr[1]:.3f} | {pr[2]:.3f} | {pr[3]:.3f} | {backup:.3f}"

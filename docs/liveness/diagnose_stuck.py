@@ -52,7 +52,7 @@ def diagnose(
     speed = agents[..., 2]
     out = outcomes(run)
     reached, stuck = np.asarray(out.reached), np.asarray(out.stuck)
-    totals = f"{out.pr_goal:.3f} | {out.pr_safe:.3f}"
+    totals = f"{reached.mean():.3f} | {np.mean(np.asarray(out.safe)):.3f}"
     clearance = np.asarray(
         [world.agent_clearance] * n_agents + [world.obstacle_clearance] * n_obstacles
     )
