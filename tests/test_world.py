@@ -374,6 +374,29 @@ def test_fast_sincos_is_float32_accurate() -> None:
     assert np.max(np.abs(c - np.cos(x.astype(np.float64)))) <= 8e-8
 
 
+def test_sincos_branch_gives_the_selected_values() -> None:
+    # `_sincos` skips XLA's sin and cos (one lax.cond) when every element is in range; its
+    # values must be those of computing both and selecting, on either branch, jitted or not,
+    # under vmap (a batched predicate), at the limit and for NaN and infinities.
+    from mamps.cars import SINCOS_LIMIT, _sincos, _sincos_selected
+
+    far = np.float32(SINCOS_LIMIT)
+    inside = np.random.default_rng(5).uniform(-far, far, 64).astype(np.float32)
+    inside[:4] = [far, -far, 0.0, -0.0]
+    edge = np.array([np.nextafter(far, np.inf), 1e4, np.nan, np.inf, -np.inf], np.float32)
+    mixed = inside.copy()
+    mixed[10:15] = edge
+    for x in (inside, mixed, edge):
+        want = [np.asarray(a) for a in jax.jit(_sincos_selected)(jnp.asarray(x))]
+        for fn in (_sincos, jax.jit(_sincos)):
+            for got, ref in zip(fn(jnp.asarray(x)), want, strict=True):
+                np.testing.assert_array_equal(np.asarray(got), ref)
+        rows = jnp.asarray(x).reshape(-1, 1) if x.size % 8 else jnp.asarray(x).reshape(8, -1)
+        batched = jax.jit(jax.vmap(_sincos))(rows)
+        for got, ref in zip(batched, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(got).ravel(), ref)
+
+
 @pytest.mark.slow
 def test_step_values_do_not_depend_on_batching() -> None:
     # The step branches on whole batches (polynomial sin/cos only when every heading is

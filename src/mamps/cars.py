@@ -560,13 +560,13 @@ class CarWorld:
         """`_euler` with the heading's sin and cos by `_sincos`, dispatched for speed.
 
         The values are always those of `_sincos`, elementwise: Cephes' polynomials while
-        |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches both
-        are computed and selected; under a `vmap` of COND_MIN_AGENTS agents or more one
-        `lax.cond` over the whole batch skips XLA's sin and cos when every heading is in range
-        (always, in practice: a car turning as hard as it can takes over 10,000 steps to wind
-        up 8192 rad), and XLA fuses the step into one polynomial kernel. That made a batch-1024
-        step about 2.3x faster (benchmarks/world_step.py, session 3). Autodiff sees the plain
-        formula with jnp.sin and jnp.cos.
+        |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches
+        `_sincos`'s own `lax.cond` over the whole batch skips XLA's sin and cos when every
+        heading is in range (always, in practice: a car turning as hard as it can takes over
+        10,000 steps to wind up 8192 rad); under a `vmap` of COND_MIN_AGENTS agents or more one
+        `lax.cond` around the whole step does, and XLA fuses the step into one polynomial
+        kernel. That made a batch-1024 step about 2.3x faster (benchmarks/world_step.py,
+        session 3). Autodiff sees the plain formula with jnp.sin and jnp.cos.
         """
 
         @jax.custom_batching.custom_vmap
@@ -1099,7 +1099,19 @@ def _sincos_xla(x: Array) -> tuple[Array, Array]:
 
 
 def _sincos(x: Array) -> tuple[Array, Array]:
-    """The step's sin and cos: `_sincos_poly` within SINCOS_LIMIT, XLA's beyond (and NaN)."""
+    """The step's sin and cos: `_sincos_poly` within SINCOS_LIMIT, XLA's beyond (and NaN).
+
+    One `lax.cond` leaves XLA's sin and cos out when every element is in range (always, in
+    practice): XLA's CPU versions call libm's `sincosf` element by element, which took 7% of
+    a batch-1 MAMPS decision when both were computed and selected (perf, session 14). Under a
+    `vmap` that batches x the cond becomes that select again; the values are the same.
+    """
+    in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
+    return jax.lax.cond(in_range, _sincos_poly, _sincos_selected, x)
+
+
+def _sincos_selected(x: Array) -> tuple[Array, Array]:
+    """`_sincos` elementwise: both computed, then selected."""
     s, c = _sincos_poly(x)
     ok = jnp.abs(x) <= SINCOS_LIMIT
     return jnp.where(ok, s, jnp.sin(x)), jnp.where(ok, c, jnp.cos(x))
