@@ -374,11 +374,12 @@ def test_fast_sincos_is_float32_accurate() -> None:
     assert np.max(np.abs(c - np.cos(x.astype(np.float64)))) <= 8e-8
 
 
-def test_sincos_branch_gives_the_selected_values() -> None:
-    # `_sincos` skips XLA's sin and cos (one lax.cond) when every element is in range; its
-    # values must be those of computing both and selecting, on either branch, jitted or not,
-    # under vmap (a batched predicate), at the limit and for NaN and infinities.
-    from mamps.cars import SINCOS_LIMIT, _sincos, _sincos_selected
+def test_branching_sincos_gives_the_steps_values() -> None:
+    # `_sincos_branching` (the shield's rollouts) skips XLA's sin and cos (one lax.cond) when
+    # every element is in range; its values must be `_sincos`'s (both computed, then
+    # selected), on either branch, jitted or not, under vmap (a batched predicate), at the
+    # limit and for NaN and infinities.
+    from mamps.cars import SINCOS_LIMIT, _sincos, _sincos_branching
 
     far = np.float32(SINCOS_LIMIT)
     inside = np.random.default_rng(5).uniform(-far, far, 64).astype(np.float32)
@@ -387,12 +388,12 @@ def test_sincos_branch_gives_the_selected_values() -> None:
     mixed = inside.copy()
     mixed[10:15] = edge
     for x in (inside, mixed, edge):
-        want = [np.asarray(a) for a in jax.jit(_sincos_selected)(jnp.asarray(x))]
-        for fn in (_sincos, jax.jit(_sincos)):
+        want = [np.asarray(a) for a in jax.jit(_sincos)(jnp.asarray(x))]
+        for fn in (_sincos_branching, jax.jit(_sincos_branching)):
             for got, ref in zip(fn(jnp.asarray(x)), want, strict=True):
                 np.testing.assert_array_equal(np.asarray(got), ref)
         rows = jnp.asarray(x).reshape(-1, 1) if x.size % 8 else jnp.asarray(x).reshape(8, -1)
-        batched = jax.jit(jax.vmap(_sincos))(rows)
+        batched = jax.jit(jax.vmap(_sincos_branching))(rows)
         for got, ref in zip(batched, want, strict=True):
             np.testing.assert_array_equal(np.asarray(got).ravel(), ref)
 

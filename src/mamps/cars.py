@@ -556,22 +556,27 @@ class CarWorld:
             axis=-1,
         )
 
-    def _integrate(self, agents: Array, accel: Array, steer: Array) -> Array:
+    def _integrate(
+        self, agents: Array, accel: Array, steer: Array, sincos: _SinCos | None = None
+    ) -> Array:
         """`_euler` with the heading's sin and cos by `_sincos`, dispatched for speed.
 
         The values are always those of `_sincos`, elementwise: Cephes' polynomials while
-        |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches
-        `_sincos`'s own `lax.cond` over the whole batch skips XLA's sin and cos when every
-        heading is in range (always, in practice: a car turning as hard as it can takes over
-        10,000 steps to wind up 8192 rad); under a `vmap` of COND_MIN_AGENTS agents or more one
-        `lax.cond` around the whole step does, and XLA fuses the step into one polynomial
-        kernel. That made a batch-1024 step about 2.3x faster (benchmarks/world_step.py,
-        session 3). Autodiff sees the plain formula with jnp.sin and jnp.cos.
+        |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches both
+        are computed and selected (or, with `sincos=_sincos_branching`, the shield's rollouts,
+        XLA's are skipped by one `lax.cond` when every heading is in range); under a `vmap` of
+        COND_MIN_AGENTS agents or more one `lax.cond` over the whole batch skips XLA's sin and
+        cos when every heading is in range (always, in practice: a car turning as hard as it
+        can takes over 10,000 steps to wind up 8192 rad), and XLA fuses the step into one
+        polynomial kernel. That made a batch-1024 step about 2.3x faster
+        (benchmarks/world_step.py, session 3). Autodiff sees the plain formula with jnp.sin
+        and jnp.cos.
         """
+        sincos = _sincos if sincos is None else sincos
 
         @jax.custom_batching.custom_vmap
         def dispatch(a: Array, u: Array, d: Array) -> Array:
-            return self._euler(a, u, d, _sincos)
+            return self._euler(a, u, d, sincos)
 
         @dispatch.def_vmap
         def batched(
@@ -684,13 +689,14 @@ class CarWorld:
 
         dx, dy: j's centre relative to car i's (exactly j - i) in the world frame; ahead and
         left: the same in car i's own frame (forward, leftward); mask: j is another car or an
-        obstacle. The geometry of the swerve's steering and of `_swerve_determined`.
+        obstacle. The geometry of the swerve's steering and of `_swerve_determined`. The
+        heading's sin and cos by `_sincos_branching` (`_sincos`'s values).
         """
         _, mask = self._clearances()
         p, th = state.positions, state.headings
         qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))  # (N, N + M): i - j
         dx, dy = -qx, -qy
-        sin, cos = (a[:, None] for a in _sincos(th))
+        sin, cos = (a[:, None] for a in _sincos_branching(th))
         return mask, dx, dy, cos * dx + sin * dy, -sin * dx + cos * dy
 
     def backup_step(self, state: CarState) -> CarState:
@@ -698,12 +704,17 @@ class CarWorld:
 
         The backup's actions are finite and within the action limits, so `step`'s sanitising
         and clipping leave them as they are; this skips them (two of the dozen kernels of a
-        rollout step at N = 4). With a disturbance it is `step` itself.
+        rollout step at N = 4). With a disturbance it is `step` itself. The Euler step takes
+        its sin and cos from `_sincos_branching`, as the swerve's steering does, which leaves
+        out XLA's (same values; 12 us of a 70 us batch-1 decision in the README loop, session
+        14).
         """
         actions = self.backup(state)
         if self.disturbance > 0:
             return self.step(state, actions)
-        agents = self._integrate(state.agents, actions[:, 0], actions[:, 1])
+        agents = self._integrate(
+            state.agents, actions[:, 0], actions[:, 1], sincos=_sincos_branching
+        )
         valid = jnp.zeros(self.n_agents, bool)
         state = eqx.tree_at(
             lambda s: (s.agents, s.t, s.invalid_action), state, (agents, state.t + 1, valid)
@@ -1099,22 +1110,24 @@ def _sincos_xla(x: Array) -> tuple[Array, Array]:
 
 
 def _sincos(x: Array) -> tuple[Array, Array]:
-    """The step's sin and cos: `_sincos_poly` within SINCOS_LIMIT, XLA's beyond (and NaN).
-
-    One `lax.cond` leaves XLA's sin and cos out when every element is in range (always, in
-    practice): XLA's CPU versions call libm's `sincosf` element by element, which took 7% of
-    a batch-1 MAMPS decision when both were computed and selected (perf, session 14). Under a
-    `vmap` that batches x the cond becomes that select again; the values are the same.
-    """
-    in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
-    return jax.lax.cond(in_range, _sincos_poly, _sincos_selected, x)
-
-
-def _sincos_selected(x: Array) -> tuple[Array, Array]:
-    """`_sincos` elementwise: both computed, then selected."""
+    """The step's sin and cos: `_sincos_poly` within SINCOS_LIMIT, XLA's beyond (and NaN)."""
     s, c = _sincos_poly(x)
     ok = jnp.abs(x) <= SINCOS_LIMIT
     return jnp.where(ok, s, jnp.sin(x)), jnp.where(ok, c, jnp.cos(x))
+
+
+def _sincos_branching(x: Array) -> tuple[Array, Array]:
+    """`_sincos`'s values, skipping XLA's sin and cos (one `lax.cond`) when all x are in range.
+
+    XLA's CPU sin and cos call libm's `sincosf` element by element: in the shield's rollouts
+    (`CarWorld.backup_step`, where the swerve's steering and the Euler step share one sin and
+    cos) that was 7% of a batch-1 MAMPS decision (perf, session 14), and skipping it took the
+    README loop from 70 to 57 us per call. The swerve's steering and `backup_step` use it; the
+    world's `step` keeps `_sincos`: in a batch-1 scan of the step alone the branch made it
+    slower (session 14). Under a `vmap` that batches x the cond is `_sincos`'s select again.
+    """
+    in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
+    return jax.lax.cond(in_range, _sincos_poly, _sincos, x)
 
 
 def _check(ok: bool, name: str, value: object, want: str) -> None:
