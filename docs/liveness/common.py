@@ -1,7 +1,8 @@
-"""What the liveness scripts share: the settings, a markdown table, a batch's outcome cells."""
+"""What the liveness scripts share: settings, arguments, a table, a batch's outcome cells."""
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Iterable
 
 import numpy as np
@@ -10,6 +11,15 @@ from mamps.episode import Episode, outcomes
 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 """The paper's settings, (agents, obstacles)."""
+
+
+def arguments(doc: str, seed: bool = True) -> argparse.ArgumentParser:
+    """A parser described by `doc`'s first line, with `--episodes` (200) and `--seed` (7)."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=200)
+    if seed:
+        parser.add_argument("--seed", type=int, default=7)
+    return parser
 
 
 def print_table(columns: list[str], rows: Iterable[str]) -> None:

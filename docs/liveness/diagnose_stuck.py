@@ -14,11 +14,10 @@ braking parameters. Prints one markdown row per setting, with its Pr(goal).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
-from common import SETTINGS, print_table
+from common import SETTINGS, arguments, print_table
 
 from mamps import Shield
 from mamps.episode import episode_keys, outcomes, run_episodes
@@ -98,9 +97,7 @@ def diagnose(
 
 def main() -> None:
     """Every setting's row, under one header."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=7)
+    parser = arguments(__doc__)
     parser.add_argument("--settings", default="3A3O,3A4O,4A3O,4A4O", help="e.g. 4A4O,3A4O")
     parser.add_argument(
         "--swerve",

@@ -22,7 +22,6 @@ total_steps=120000, seed=2)`, the collection's shield replaced) and evaluates it
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from common import outcome_cells
+from common import arguments, outcome_cells
 from jax import Array
 
 from mamps import CarState, CarWorld, Shield
@@ -139,8 +138,7 @@ def evaluate(path: Path, world: CarWorld, episodes: int) -> None:
 
 def main() -> None:
     """Train (with `--train`) and evaluate."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=200)
+    parser = arguments(__doc__, seed=False)
     parser.add_argument("--settings", default="4A4O")
     parser.add_argument("--train", type=Path, default=None, help="train 4A4O into this folder")
     parser.add_argument("--policy", type=Path, nargs="*", default=[], help="4A4O files, too")

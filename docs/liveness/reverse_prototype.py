@@ -19,14 +19,13 @@ it (the broad phase, the robust shield, the NumPy transcription, the checkpoints
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from common import outcome_cells
+from common import arguments, outcome_cells
 from jax import Array
 
 from mamps import CarState, CarWorld, Shield
@@ -79,8 +78,7 @@ def evaluate(path: Path, episodes: int) -> None:
 
 def main() -> None:
     """Train (with `--train`) and evaluate."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=200)
+    parser = arguments(__doc__, seed=False)
     parser.add_argument("--policy", type=Path, nargs="*", default=None)
     parser.add_argument("--train", type=Path, default=None, help="train 4A4O into this folder")
     args = parser.parse_args()

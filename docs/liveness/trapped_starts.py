@@ -14,13 +14,12 @@ shielded cars' misses they are; the last columns compare Pr(goal) over the unmar
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import SETTINGS, print_table
+from common import SETTINGS, arguments, print_table
 from escape_prototype import Escape
 from jax import Array
 
@@ -76,9 +75,7 @@ def row(n_agents: int, n_obstacles: int, episodes: int, seed: int) -> str:
 
 def main() -> None:
     """Every setting's row, under one header."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=7)
+    parser = arguments(__doc__)
     args = parser.parse_args()
     columns = [
         "setting",

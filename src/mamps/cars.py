@@ -563,8 +563,8 @@ class CarWorld:
 
         The values are always those of `_sincos`, elementwise: Cephes' polynomials while
         |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches both
-        are computed and selected (or, with `sincos=_sincos_branching`, the shield's rollouts,
-        XLA's are skipped by one `lax.cond` when every heading is in range); under a `vmap` of
+        are computed and selected, unless `sincos` is `_sincos_branching` (the shield's
+        rollouts: one `lax.cond` skips XLA's when every heading is in range); under a `vmap` of
         COND_MIN_AGENTS agents or more one `lax.cond` over the whole batch skips XLA's sin and
         cos when every heading is in range (always, in practice: a car turning as hard as it
         can takes over 10,000 steps to wind up 8192 rad), and XLA fuses the step into one

@@ -12,8 +12,8 @@ boundary at every step (the world's state, the shield's info); `equinox.Module` 
 
 A record is frozen and compares by identity (`==` on two records of arrays has no single
 truth value); update it with `dataclasses.replace` or `eqx.tree_at`. JAX rebuilds a record
-through its `__init__`, passing every field by keyword, sometimes with placeholders or None
-in place of arrays. A custom `__init__` must therefore store what it is given and compute a
+through its `__init__`, passing every field by keyword; in place of an array it may pass a
+placeholder or None. A custom `__init__` must therefore store what it is given and compute a
 default only for an argument that was left out (as `CarState`'s slip does).
 """
 
