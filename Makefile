@@ -17,9 +17,14 @@ install: $(STAMP)
 demo: install
 	$(BIN)/mamps demo
 
+# Python everywhere in the repository, docs/ scripts included (not the code blocks in .md files,
+# whose comments are aligned by hand).
+LINTED := src tests benchmarks examples docs
+RUFF_FORMAT := $(BIN)/ruff format --extend-exclude '*.md'
+
 lint: install
-	$(BIN)/ruff check src tests benchmarks examples
-	$(BIN)/ruff format --check src tests benchmarks examples
+	$(BIN)/ruff check $(LINTED)
+	$(RUFF_FORMAT) --check $(LINTED)
 	$(BIN)/mypy
 
 # Tests run in $(TEST_WORKERS) pytest-xdist processes that share one JAX compilation cache
@@ -38,8 +43,8 @@ test-fast: install
 	$(PYTEST) -m "not slow"
 
 format: install
-	$(BIN)/ruff format src tests benchmarks examples
-	$(BIN)/ruff check --fix src tests benchmarks examples
+	$(RUFF_FORMAT) $(LINTED)
+	$(BIN)/ruff check --fix $(LINTED)
 
 bench: install
 	$(BIN)/python benchmarks/world_step.py
