@@ -20,7 +20,7 @@ Departures from the paper where it is silent (see docs/shield.md):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.records import record
 from mamps.system import MultiAgentSystem, State, backup_step, recovers_within, step_checks
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
@@ -39,9 +38,15 @@ EXACT_MAX_AGENTS = 12
 """Largest N for `exact`: it checks all 2^N configurations at once (4096 rollouts at N=12)."""
 
 
-@record
-class ShieldInfo:
-    """What the shield decided and why, for one state."""
+class ShieldInfo(NamedTuple):
+    """What the shield decided and why, for one state.
+
+    A NamedTuple, not a `mamps.records.record`: a jitted shield's info is rebuilt from its
+    output arrays on every call, and JAX builds a NamedTuple (`tuple.__new__`) faster than a
+    dataclass through its `__init__` (a trivial jitted call returning the shield's outputs:
+    16.0 us against 17.9, `benchmarks/call_overhead.py`). Update one with `_replace` or
+    `eqx.tree_at`.
+    """
 
     use_learned: Array  # (N,) bool: the configuration b; agent i keeps its proposed action
     recoverable: Array  # (N,) bool: eta of the last check (per-agent recoverability)
