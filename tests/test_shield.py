@@ -165,7 +165,7 @@ def batched_decisions(
         out = {}
         for name, sh in shields.items():
             actions, info = sh(state, proposed)
-            out[name] = {"actions": actions, **vars(info)}
+            out[name] = {"actions": actions, **info._asdict()}
         return out
 
     return jax.jit(jax.vmap(decide))
