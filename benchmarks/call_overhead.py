@@ -13,6 +13,7 @@ loop. Ratios are against the plain tuple.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from collections.abc import Callable
@@ -66,18 +67,17 @@ def main() -> None:
     proposed = jnp.tile(jnp.array([1.0, 0.3]), (4, 1))
     states, props = readme_loop_states(world, episodes=1)
     count = jax.tree.leaves(states)[0].shape[0]
-    mid = [jax.tree.map(lambda x, i=i: x[i], states) for i in range(count)]
-    mid_props = [props[i] for i in range(count)]
+    mid = itertools.cycle(
+        [(jax.tree.map(lambda x, i=i: x[i], states), props[i]) for i in range(count)]
+    )
 
     kinds = ("tuple", "ShieldInfo (record)", "NamedTuple", "two arrays")
     fns = {k: trivial(k) for k in kinds}
     calls = {k: (lambda f=f: f(start, proposed)) for k, f in fns.items()}
     calls["shield at a stable start"] = lambda: shield(start, proposed)
-    cycle = iter(range(10**12))
 
     def shield_mid() -> object:
-        i = next(cycle) % count
-        return shield(mid[i], mid_props[i])
+        return shield(*next(mid))
 
     calls["shield, README loop states"] = shield_mid
     for call in calls.values():

@@ -257,8 +257,7 @@ def test_backup_step_is_step_of_the_backup_bit_for_bit(backup: str) -> None:
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # one state at a time (lax.map), as the batch-1 shield runs it: backup_step's sin and cos
     # then branch on the headings (in range or not, NaN) instead of selecting
-    first = jax.tree.map(lambda x: x[:64], states)
-    single = jax.jit(lambda s: jax.lax.map(world.backup_step, s))(first)
+    single = jax.jit(lambda s: jax.lax.map(world.backup_step, s))(first_of(states, 64))
     for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(first_of(want, 64)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

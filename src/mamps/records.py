@@ -15,8 +15,8 @@ configurations). A type only returned, with no defaults to compute, is rebuilt f
 A record is frozen and compares by identity (`==` on two records of arrays has no single
 truth value); update it with `dataclasses.replace` or `eqx.tree_at`. JAX rebuilds a record
 through its `__init__`, passing every field by keyword; in place of an array it may pass a
-placeholder or None. A custom `__init__` must therefore store what it is given and compute a
-default only for an argument that was left out (as `CarState`'s slip does).
+placeholder or None. A custom `__init__` must therefore store what it is given, and compute
+defaults only for the arguments left out (as `CarState`'s slip does).
 """
 
 from __future__ import annotations
