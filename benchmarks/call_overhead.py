@@ -5,7 +5,8 @@ This times, in one process (separate interpreters of one script differ by up to 
 2-core machine) and in blocks of consecutive calls in a rotating order, trivial jitted
 functions of the shield's arguments that return the shield's outputs in different forms, and
 the shield itself at a stable start (no rollout runs) and on mid-episode states of the README
-loop. Ratios are against the plain tuple.
+loop, and 40 reductions as XLA reduce ops against the same unrolled (`mamps.reductions`).
+Ratios are against the plain tuple.
 
     .venv/bin/python benchmarks/call_overhead.py [--calls 4000] [--rounds 3]
 """
@@ -25,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import mamps
+from mamps.reductions import any_
 
 sys.path.insert(0, str(Path(__file__).parent))
 from shield import readme_loop_states  # noqa: E402
@@ -55,6 +57,19 @@ def trivial(kind: str) -> Callable[..., Any]:
     return f
 
 
+def reductions(fold: Callable[..., jax.Array], count: int = 40) -> Callable[..., Any]:
+    """A jitted function of `count` any-reductions of (4, 8) rows, by `fold`."""
+
+    @jax.jit
+    def f(x: jax.Array) -> jax.Array:
+        acc = jnp.zeros(x.shape[0], bool)
+        for k in range(count):
+            acc = acc ^ fold(x * (k + 1) > 1.5, axis=1)
+        return acc
+
+    return f
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=4000, help="calls per function and round")
@@ -80,6 +95,12 @@ def main() -> None:
         return shield(*next(mid))
 
     calls["shield, README loop states"] = shield_mid
+    # XLA's CPU runtime allocates a placeholder per reducer value on every execution
+    # (mamps.reductions): 40 reduce ops against the same 40 unrolled
+    rows = jnp.linspace(0, 1, 32).reshape(4, 8)
+    for name, fold in (("40 jnp.any (4, 8)", jnp.any), ("40 mamps any_ (4, 8)", any_)):
+        jitted = reductions(fold)
+        calls[name] = lambda f=jitted: f(rows)
     for call in calls.values():
         jax.block_until_ready(call())
     times: dict[str, list[float]] = {k: [] for k in calls}
@@ -99,6 +120,8 @@ def main() -> None:
     for name, ts in times.items():
         med = float(np.median(ts))
         print(f"| {name} | {med * 1e6:.1f} | {med / base:.2f}x |")
+    ratio = np.median(times["40 jnp.any (4, 8)"]) / np.median(times["40 mamps any_ (4, 8)"])
+    print(f"40 reduce ops cost {ratio:.2f}x the same reductions unrolled (mamps.reductions)")
 
 
 if __name__ == "__main__":
