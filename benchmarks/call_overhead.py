@@ -5,7 +5,7 @@ This times, in one process (separate interpreters of one script differ by up to 
 2-core machine) and in blocks of consecutive calls in a rotating order, trivial jitted
 functions of the shield's arguments that return the shield's outputs in different forms, and
 the shield itself at a stable start (no rollout runs) and on mid-episode states of the README
-loop, and 40 reductions as XLA reduce ops against the same unrolled (`mamps.reductions`).
+loop, and 40 reductions as XLA reduce ops against the same unrolled into elementwise ORs.
 Ratios are against the plain tuple.
 
     .venv/bin/python benchmarks/call_overhead.py [--calls 4000] [--rounds 3]
@@ -14,6 +14,7 @@ Ratios are against the plain tuple.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import sys
 import time
@@ -26,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import mamps
-from mamps.reductions import any_
 
 sys.path.insert(0, str(Path(__file__).parent))
 from shield import readme_loop_states  # noqa: E402
@@ -47,7 +47,7 @@ def trivial(kind: str) -> Callable[..., Any]:
         flags = state.invalid_action
         parts = (flags, ~flags, state.t >= 0, state.t)
         info = {
-            "ShieldInfo (record)": lambda: mamps.ShieldInfo(*parts),
+            "mamps.ShieldInfo": lambda: mamps.ShieldInfo(*parts),
             "NamedTuple": lambda: InfoTuple(*parts),
             "tuple": lambda: parts,
             "two arrays": lambda: parts[:2],
@@ -55,6 +55,12 @@ def trivial(kind: str) -> Callable[..., Any]:
         return proposed + 1, info
 
     return f
+
+
+def unrolled_any(x: jax.Array, axis: int) -> jax.Array:
+    """`jnp.any(x, axis)` as elementwise ORs of the slices along `axis` (no reduce op)."""
+    columns = [jax.lax.index_in_dim(x, j, axis, keepdims=False) for j in range(x.shape[axis])]
+    return functools.reduce(jnp.logical_or, columns)
 
 
 def reductions(fold: Callable[..., jax.Array], count: int = 40) -> Callable[..., Any]:
@@ -86,7 +92,7 @@ def main() -> None:
         [(jax.tree.map(lambda x, i=i: x[i], states), props[i]) for i in range(count)]
     )
 
-    kinds = ("tuple", "ShieldInfo (record)", "NamedTuple", "two arrays")
+    kinds = ("tuple", "mamps.ShieldInfo", "NamedTuple", "two arrays")
     fns = {k: trivial(k) for k in kinds}
     calls = {k: (lambda f=f: f(start, proposed)) for k, f in fns.items()}
     calls["shield at a stable start"] = lambda: shield(start, proposed)
@@ -95,10 +101,10 @@ def main() -> None:
         return shield(*next(mid))
 
     calls["shield, README loop states"] = shield_mid
-    # XLA's CPU runtime allocates a placeholder per reducer value on every execution
-    # (mamps.reductions): 40 reduce ops against the same 40 unrolled
+    # XLA's CPU runtime allocates a placeholder for each value of a reduce op's reducer on
+    # every execution (docs/shield.md, "Speed"): 40 reduce ops against the same 40 unrolled
     rows = jnp.linspace(0, 1, 32).reshape(4, 8)
-    for name, fold in (("40 jnp.any (4, 8)", jnp.any), ("40 mamps any_ (4, 8)", any_)):
+    for name, fold in (("40 jnp.any (4, 8)", jnp.any), ("40 unrolled any (4, 8)", unrolled_any)):
         jitted = reductions(fold)
         calls[name] = lambda f=jitted: f(rows)
     for call in calls.values():
@@ -120,8 +126,8 @@ def main() -> None:
     for name, ts in times.items():
         med = float(np.median(ts))
         print(f"| {name} | {med * 1e6:.1f} | {med / base:.2f}x |")
-    ratio = np.median(times["40 jnp.any (4, 8)"]) / np.median(times["40 mamps any_ (4, 8)"])
-    print(f"40 reduce ops cost {ratio:.2f}x the same reductions unrolled (mamps.reductions)")
+    ratio = np.median(times["40 jnp.any (4, 8)"]) / np.median(times["40 unrolled any (4, 8)"])
+    print(f"40 reduce ops cost {ratio:.2f}x the same reductions unrolled")
 
 
 if __name__ == "__main__":

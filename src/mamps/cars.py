@@ -21,7 +21,6 @@ from jax import Array
 
 from mamps.geometry import pairwise, segment_within, within
 from mamps.records import record
-from mamps.reductions import all_, any_, min_
 
 F32 = jnp.float32
 P = ParamSpec("P")
@@ -487,7 +486,7 @@ class CarWorld:
                 f"actions has shape {actions.shape}; this world needs "
                 f"{(self.n_agents, self.action_dim)} (one [accel, steer] per agent)."
             )
-        invalid = ~all_(jnp.isfinite(actions), axis=-1)
+        invalid = ~jnp.all(jnp.isfinite(actions), axis=-1)
         actions = jnp.where(invalid[:, None], self._brake(), actions)
         accel = jnp.clip(actions[:, 0], -self.max_accel, self.max_accel)
         steer = jnp.clip(actions[:, 1], -self.max_steer, self.max_steer)
@@ -536,7 +535,7 @@ class CarWorld:
             raise ValueError(
                 f"disturbance has shape {w.shape}; this world needs {(self.n_agents, 2)}."
             )
-        w = jnp.where(all_(jnp.isfinite(w), axis=-1, keepdims=True), w, F32(0))
+        w = jnp.where(jnp.all(jnp.isfinite(w), axis=-1, keepdims=True), w, F32(0))
         bound = F32(self.disturbance * self.dt) * state.speeds
         length = jnp.sqrt(jnp.sum(w * w, axis=-1))
         shrink = jnp.where(length > bound, bound / jnp.maximum(length, F32(1e-30)), F32(1))
@@ -650,22 +649,40 @@ class CarWorld:
     def _swerve_steer(self, state: CarState) -> Array:
         """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer.
 
-        The nearest is the first index at the smallest distance (argmin's choice; objects
-        not ahead count as infinitely far). Two min-reductions find it: the distance, then
-        the least 2 j + (j on the left) at that distance. XLA's variadic reduction (one pass
-        over distance, index, side and ahead) took as long per rollout step, and its
-        reducer's 18 values cost the batch-1 shield a runtime allocation each per call
-        (`mamps.reductions`).
+        The nearest is the first index at the smallest distance (argmin's choice). With up
+        to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
+        whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 went
+        from 0.61 to 0.48 us); with more, plain min-reductions, since XLA's CPU variadic
+        reduction is a slow scalar path on long rows (argmin cost 23x a braking rollout step
+        at N = 64). Both give the same steering bit for bit.
         """
         mask, dx, dy, ahead, left = self._in_car_frames(state)
-        candidate = jax.lax.stop_gradient(mask & (ahead > 0))
-        dist_sq = jax.lax.stop_gradient(jnp.where(candidate, dx * dx + dy * dy, jnp.inf))
+        candidate = mask & (ahead > 0)
+        dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
         k = dist_sq.shape[1]
-        code = jnp.arange(k, dtype=jnp.int32)[None] * 2 + (left > 0)
-        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
-        on_left = (jnp.min(jnp.where(at_min, code, 2 * k), axis=1) & 1) == 1
+
+        def nearer(a: tuple[Array, ...], b: tuple[Array, ...]) -> tuple[Array, ...]:
+            # (distance, index, on the left, anything ahead): the lexicographic min of
+            # (distance, index) with its side, and an OR; associative and commutative.
+            first = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+            return (
+                *(jnp.where(first, x, y) for x, y in zip(a[:3], b[:3], strict=True)),
+                a[3] | b[3],
+            )
+
+        if k <= 16:
+            index = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32)[None], dist_sq.shape)
+            operands = jax.lax.stop_gradient((dist_sq, index, left > 0, candidate))
+            init = (F32(jnp.inf), jnp.int32(k), False, False)
+            _, _, on_left, any_ahead = jax.lax.reduce(operands, init, nearer, (1,))
+        else:
+            index = jnp.arange(k, dtype=jnp.int32)[None]
+            at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
+            nearest = jnp.min(jnp.where(at_min, index, k), axis=1, keepdims=True)
+            on_left = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1) > 0
+            any_ahead = jnp.any(candidate, axis=1)
         away = jnp.where(on_left, -F32(self.max_steer), F32(self.max_steer))
-        return jnp.where(any_(candidate, axis=1), away, F32(0))
+        return jnp.where(any_ahead, away, F32(0))
 
     def _in_car_frames(self, state: CarState) -> tuple[np.ndarray, Array, Array, Array, Array]:
         """(mask, dx, dy, ahead, left), each (N, N + M): every other object j seen from car i.
@@ -755,12 +772,12 @@ class CarWorld:
         p = state.positions
         objects = jnp.concatenate([p, state.obstacles])
         radii = jnp.concatenate([radius, jnp.zeros(m, F32)])
-        size = jnp.abs(objects[:, 0]) + jnp.abs(objects[:, 1]) + radii  # (N + M,): |x| + |y| + r
+        size = jnp.sum(jnp.abs(objects), axis=1) + radii  # (N + M,): |x| + |y| + radius
         qx, qy = pairwise(p, objects)
         slack = F32(1e-3) * (1 + size[:n, None] + size[None])
         gap = radius[:, None] + radii[None] + self._clear_lengths()[None] + slack
         apart = (qx * qx + qy * qy >= gap * gap) & jnp.isfinite(gap)  # inf, NaN: not sure
-        return all_(apart | ~mask, axis=1)
+        return jnp.all(apart | ~mask, axis=1)
 
     def _stopping_bounds(self, speeds: Array) -> tuple[Array, Array]:
         """Upper bounds (N,) on the path length and on the steps to rest under the backup.
@@ -843,7 +860,7 @@ class CarWorld:
         for every position within the slips (disturbance > 0): each distance exceeds the
         clearance by slip_i + slip_j (slip_i for an obstacle).
         """
-        return ~any_(self._contacts(state), axis=1)
+        return ~jnp.any(self._contacts(state), axis=1)
 
     @_compiled_when_eager
     def safe_step(self, state: CarState, next_state: CarState) -> Array:
@@ -863,7 +880,7 @@ class CarWorld:
             p0, p1, z = state.positions, next_state.positions, state.obstacles
             rel0 = pairwise(p0, jnp.concatenate([p0, z]))
             rel1 = pairwise(p1, jnp.concatenate([p1, z]))
-            ok = ~any_(segment_within(*rel0, *rel1, limit) & mask, axis=1)
+            ok = ~jnp.any(segment_within(*rel0, *rel1, limit) & mask, axis=1)
         if self.disturbance > 0 and self.backup_policy != "brake":
             sure = self._swerve_determined(state) | self._clear_whatever_it_steers(state)
             if self.backup_policy == "committed":
@@ -913,10 +930,10 @@ class CarWorld:
         dist = jnp.sqrt(dx * dx + dy * dy)
         possible = mask & (ahead + e > 0)
         sure = mask & (ahead > e)
-        bound = min_(jnp.where(sure, dist + e, jnp.inf), axis=1, keepdims=True)
+        bound = jnp.min(jnp.where(sure, dist + e, jnp.inf), axis=1, keepdims=True)
         nearest = possible & (dist - e <= bound)  # may be the nearest object ahead
-        one_side = all_(~nearest | (left > e), axis=1) | all_(~nearest | (-left > e), axis=1)
-        return jnp.where(any_(possible, axis=1), any_(sure, axis=1) & one_side, True)
+        one_side = jnp.all(~nearest | (left > e), axis=1) | jnp.all(~nearest | (-left > e), axis=1)
+        return jnp.where(jnp.any(possible, axis=1), jnp.any(sure, axis=1) & one_side, True)
 
     @_compiled_when_eager
     def stable(self, state: CarState) -> Array:
@@ -1109,7 +1126,7 @@ def _sincos_branching(x: Array) -> tuple[Array, Array]:
     world's `step` keeps `_sincos`: in a batch-1 scan of the step alone the branch made it
     slower (session 14). Under a `vmap` that batches x the cond is `_sincos`'s select again.
     """
-    in_range = all_(jnp.abs(x) <= SINCOS_LIMIT)
+    in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
     return jax.lax.cond(in_range, _sincos_poly, _sincos, x)
 
 

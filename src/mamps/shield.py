@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.reductions import all_, any_
 from mamps.system import MultiAgentSystem, State, backup_step, recovers_within, step_checks
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
@@ -113,7 +112,7 @@ def _backup_rollout(
         return False if found is None else r.safe & found
 
     def cond(r: _Rollout) -> Array:
-        return (r.t + 1 < horizon) & any_(r.safe & ~r.recoverable)
+        return (r.t + 1 < horizon) & jnp.any(r.safe & ~r.recoverable)
 
     def body(r: _Rollout) -> _Rollout:
         nxt = backup_step(system, r.state)
@@ -244,7 +243,7 @@ def _prepare(
         raise ValueError(f"proposed has shape {jnp.shape(proposed)}; this system needs {shape}.")
     backup = jnp.asarray(system.backup(state))
     proposed = jnp.asarray(proposed, backup.dtype)
-    finite = all_(jnp.isfinite(proposed), axis=-1)
+    finite = jnp.all(jnp.isfinite(proposed), axis=-1)
     return proposed, backup, finite, _horizon(system, horizon)
 
 
@@ -279,8 +278,8 @@ def _search(
 
     def body(s: _Search) -> _Search:
         eta = check(s.use_learned)
-        certified = all_(eta)
-        done = certified | ~any_(s.use_learned)
+        certified = jnp.all(eta)
+        done = certified | ~jnp.any(s.use_learned)
         b = jnp.where(done, s.use_learned, refine(s.use_learned, eta))
         return _Search(
             use_learned=b,
@@ -306,7 +305,7 @@ def _search(
 def _mamps_refine(b: Array, eta: Array) -> Array:
     """Algorithm 1, lines 7-12: b' = b AND eta; if b' = b then all-false."""
     b_next = b & eta
-    return jnp.where(all_(b_next == b), jnp.zeros_like(b), b_next)
+    return jnp.where(jnp.all(b_next == b), jnp.zeros_like(b), b_next)
 
 
 def _naive_refine(b: Array, eta: Array) -> Array:
@@ -346,7 +345,7 @@ def none(
     return proposed, ShieldInfo(
         use_learned=use_learned,
         recoverable=eta,
-        certified=all_(eta),
+        certified=jnp.all(eta),
         iterations=jnp.asarray(1, jnp.int32),
     )
 
