@@ -213,11 +213,14 @@ class Table:
             print("| " + " | ".join(row) + " |")
 
 
-def readme_loop(episodes: int) -> dict[str, np.ndarray]:
+def readme_loop(episodes: int, explain: bool = False) -> dict[str, np.ndarray]:
     """The README's "Shielding any policy" loop; the time of each shield decision (us).
 
     The loop is the README's, line for line (a few episodes with keys 0, 1, ...), except that
-    the policy's proposal is computed before the timed calls. Each decision is timed twice,
+    the policy's proposal is computed before the timed calls. It times the README's
+    `jax.jit(shield.actions)` (the actions alone), or with `explain` the README's other call,
+    `jax.jit(shield)`, which returns `(actions, info)` (and the loop asserts
+    `info.certified`). Each decision is timed twice,
     alternately: "waited", the call and `jax.block_until_ready` on its outputs (what every
     other row times; the wait walks the output pytree in Python, some tens of us at batch
     1); and "as written", the call alone, as the README makes it. The second counts only
@@ -227,10 +230,13 @@ def readme_loop(episodes: int) -> dict[str, np.ndarray]:
     the same shapes, is timed the same two ways: the floor of any call here.
     """
     world = mamps.CarWorld(n_agents=4, n_obstacles=4)
-    shield = jax.jit(mamps.Shield(world, method="mamps"))
+    shield = mamps.Shield(world, method="mamps")
+    decide = jax.jit(shield if explain else shield.actions)
 
     @jax.jit
-    def trivial(state: CarState, proposed: jax.Array) -> tuple[jax.Array, mamps.ShieldInfo]:
+    def trivial(state: CarState, proposed: jax.Array) -> Any:
+        if not explain:
+            return proposed + 1
         flags = state.invalid_action
         return proposed + 1, mamps.ShieldInfo(
             use_learned=flags, recoverable=~flags, certified=state.t >= 0, iterations=state.t
@@ -260,13 +266,13 @@ def readme_loop(episodes: int) -> dict[str, np.ndarray]:
             for name in order:
                 times[f"floor {name}"].append(timers[name](trivial, state, proposed)[0])
             for name in order:
-                dt, (actions, info) = timers[name](shield, state, proposed)
+                dt, out = timers[name](decide, state, proposed)
                 times[name].append(dt)
                 if name == "as written":
-                    outputs = jax.tree.leaves((actions, info))
-                    not_ready += not all(leaf.is_ready() for leaf in outputs)
+                    not_ready += not all(leaf.is_ready() for leaf in jax.tree.leaves(out))
+            actions, info = out if explain else (out, None)
             state = world.step(state, actions)
-            assert world.safe(state).all() and info.certified
+            assert world.safe(state).all() and (info is None or info.certified)
     out = {k: np.asarray(v[1:]) * 1e6 for k, v in times.items()}  # the first call compiles
     out["not ready"] = np.asarray(not_ready)
     return out
@@ -380,11 +386,14 @@ def readme_child(calls: int, path: str, loop_only: bool) -> dict[str, Any]:
 def run_readme_child(calls: int, loop_only: bool) -> None:
     """Child process: the README loop (and the benchmark states), as JSON on stdout."""
     loop = readme_loop(episodes=3)
+    explained = readme_loop(episodes=3, explain=True)
+    loop["not ready"] = loop["not ready"] + explained.pop("not ready")
+    loop.update({f"info {k}": v for k, v in explained.items()})
     result: dict[str, Any] = {
         "async": bool(jax.config.values["jax_cpu_enable_async_dispatch"]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "not_ready": int(loop.pop("not ready")),
-        "calls": len(loop["as written"]) + 1,  # the first, dropped, compiled
+        "calls": len(loop["as written"]) + len(loop["info as written"]) + 2,  # + the compiles
     }
     for key, us in loop.items():
         result[key] = {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))}
@@ -453,7 +462,7 @@ def main() -> None:
 
         loop, p99, floor = median("waited"), median("waited", "p99"), median("floor waited")
         note = (
-            f"target <= 50 us; median of {len(results)} interpreters"
+            f"median of {len(results)} interpreters"
             if not README_PATHS[path]
             else f"{loop / base:.2f}x the defaults' time"
         )
@@ -466,10 +475,16 @@ def main() -> None:
         else:
             written = f"{median('as written'):.1f} / {median('as written', 'p99'):.1f}"
         table.add(f"README loop, fresh interpreter, {path}, as written (us)", written, "",
-                  "the call alone; its outputs were computed when it returned")  # fmt: skip
+                  "the call alone; its outputs were computed when it returned"
+                  + ("; target <= 50 us" if not README_PATHS[path] else ""))  # fmt: skip
         table.add(f"a trivial jitted call of the same arguments there, {path} (us)",
                   f"{floor:.1f} waited, {median('floor as written'):.1f} as written", "",
                   "the floor of any call in that loop")  # fmt: skip
+        info_loop, info_floor = median("info as written"), median("info floor as written")
+        table.add(f"README loop with info (jax.jit(shield)), {path}, as written (us)",
+                  f"{info_loop:.1f} / {median('info as written', 'p99'):.1f}", "",
+                  f"{info_loop - median('as written'):+.1f} us for the 4 info arrays; "
+                  f"a trivial call with them {info_floor:.1f}")  # fmt: skip
         table.add(f"these states, fresh interpreter, {path} (us)",
                   f"{first['states']['median']:.1f} / {first['states']['p99']:.1f}")  # fmt: skip
         fast, slow = first["readme_replayed"]["fast"], first["readme_replayed"]["plain"]

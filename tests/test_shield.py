@@ -730,25 +730,51 @@ def test_nan_proposal_gets_the_backup_and_out_of_range_is_simulated_clipped() ->
 
 
 def test_the_readme_loop_executes_only_states_the_shield_certified() -> None:
-    """The README's loop, as written: the shield, the eager `world.step` and a third program
-    (`is_recoverable`) are compiled separately, and XLA may contract a * b + c into an FMA in
-    one and not in another. Every executed next state must still be one the shield certified:
-    recoverable for every agent (Theorem 1's inductive step, across programs)."""
+    """The README's loop, as written: the shield (`shield.actions`, and `shield` for why), the
+    eager `world.step` and a third program (`is_recoverable`) are compiled separately, and XLA
+    may contract a * b + c into an FMA in one and not in another. Every executed next state
+    must still be one the shield certified: recoverable for every agent (Theorem 1's inductive
+    step, across programs); and the two shield programs decide alike."""
     world = CarWorld(n_agents=4, n_obstacles=4)
-    decide = jax.jit(Shield(world, method="mamps"))
+    shield = Shield(world, method="mamps")
+    decide, explain = jax.jit(shield.actions), jax.jit(shield)
     recoverable = jax.jit(lambda s: is_recoverable(world, s))
     proposed = jnp.tile(jnp.array([1.0, 0.3]), (world.n_agents, 1))  # the README's policy
     intervened = 0
     for episode in range(2):
         state = world.reset(jax.random.key(episode))
         for _ in range(world.episode_steps):
-            actions, info = decide(state, proposed)
+            actions = decide(state, proposed)
+            explained, info = explain(state, proposed)
+            np.testing.assert_array_equal(actions, explained)
             state = world.step(state, actions)
             assert bool(info.certified) and bool(world.safe(state).all())
             assert bool(recoverable(state).all())
             intervened += int(not info.use_learned.all())
     print(f"intervened at {intervened} of {2 * world.episode_steps} steps")
     assert intervened > 50  # the full-throttle cars need the shield often
+
+
+def test_shield_actions_is_the_first_output_under_jit_vmap_and_scan() -> None:
+    world = CarWorld(n_agents=3)
+    shield = Shield(world, method="mamps")
+    states = jax.vmap(world.reset)(jax.random.split(jax.random.key(3), 4))
+    proposed = jnp.tile(jnp.array([1.0, 0.6]), (4, 3, 1))
+    both = jax.jit(jax.vmap(shield))(states, proposed)[0]
+    np.testing.assert_array_equal(jax.jit(jax.vmap(shield.actions))(states, proposed), both)
+
+    def run(state: CarState, fn: Callable[..., jax.Array]) -> jax.Array:
+        def body(s: CarState, _: None) -> tuple[CarState, jax.Array]:
+            a = fn(s, proposed[0])
+            return world.step(s, a), a
+
+        return jax.lax.scan(body, state, None, length=40)[1]
+
+    first = jax.tree.map(lambda x: x[0], states)
+    np.testing.assert_array_equal(
+        jax.jit(run, static_argnums=1)(first, shield.actions),
+        jax.jit(run, static_argnums=1)(first, lambda s, p: shield(s, p)[0]),
+    )
 
 
 def test_shield_is_jittable_and_vmappable_over_states() -> None:

@@ -434,6 +434,15 @@ class Shield(eqx.Module):
         """The shielded actions (N, action_dim) for `proposed` at `state`, and why."""
         return _METHODS[self.method](self.system, state, proposed, self.horizon)
 
+    def actions(self, state: State, proposed: Array) -> Array:
+        """The shielded actions alone: `self(state, proposed)[0]`, the same decision.
+
+        For a control loop that executes the actions and does not read `ShieldInfo`: jitted,
+        a call returns one array instead of five, which at batch 1 is most of a call's cost
+        beyond the decision itself (the README loop: about 10 us of 57, benchmarks/shield.py).
+        """
+        return self(state, proposed)[0]
+
 
 def _horizon(system: MultiAgentSystem, horizon: int | None) -> int:
     if horizon is None:
