@@ -438,8 +438,8 @@ class Shield(eqx.Module):
         """The shielded actions alone: `self(state, proposed)[0]`, the same decision.
 
         For a control loop that executes the actions and does not read `ShieldInfo`: jitted,
-        a call returns one array instead of five, which at batch 1 is most of a call's cost
-        beyond the decision itself (the README loop: about 10 us of 57, benchmarks/shield.py).
+        a call returns one array instead of five, about 11 us less at batch 1 (the README
+        loop: 48 against 59 us per call, benchmarks/shield.py).
         """
         return self(state, proposed)[0]
 
