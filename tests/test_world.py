@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamps import CarState, CarWorld
+from mamps import CarState, CarWorld, Shield
 from mamps.cars import BACKUP_POLICIES, PLACEMENT_DENSITY
 from mamps.geometry import segment_within as _segment_within
 from memories import steering_memory
@@ -193,6 +193,42 @@ def test_step_rejects_wrong_action_shape(shape: tuple[int, ...]) -> None:
         world.step(state, jnp.zeros(shape))
     with pytest.raises(ValueError, match=r"actions has shape"):
         jax.jit(world.step)(state, jnp.zeros(shape))
+
+
+@pytest.mark.parametrize(
+    ("other", "field"),
+    [
+        (CarWorld(n_agents=2, n_obstacles=3), "agents"),
+        (CarWorld(n_agents=3, n_obstacles=2), "obstacles"),
+        (CarWorld(n_agents=3, n_obstacles=3, backup_policy="committed"), "steer"),
+    ],
+)
+def test_a_state_of_another_world_is_refused_by_name(other: CarWorld, field: str) -> None:
+    """Every state-taking method (eager, jitted, and through the shield) names the field;
+    a state of the same world, and a batch of them where a method broadcasts, still pass."""
+    world = CarWorld(n_agents=3, n_obstacles=3, backup_policy="committed")
+    state = other.reset(jax.random.key(0))
+    if field == "steer":  # the same N and M, but a steering memory of another length
+        state = eqx.tree_at(lambda s: s.steer, state, jnp.zeros(4))
+    match = rf"state\.{field} has shape .*; this world \(n_agents=3, n_obstacles=3\) needs"
+    calls = [
+        lambda s: world.step(s, jnp.zeros((3, 2))),
+        world.backup,
+        world.safe,
+        lambda s: world.safe_step(s, s),
+        world.stable,
+        world.observe,
+        world.reached,
+        jax.jit(world.safe),
+        lambda s: jax.jit(Shield(world, method="mamps"))(s, jnp.zeros((3, 2))),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match=match):
+            call(state)
+    own = world.reset(jax.random.key(0))
+    assert bool(world.safe(own).all())
+    batch = jax.vmap(world.reset)(jax.random.split(jax.random.key(1), 2))
+    assert world.reached(batch).shape == (2, 3)
 
 
 # ----------------------------------------------------------------------------- reset

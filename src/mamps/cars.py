@@ -114,18 +114,40 @@ def _compiled_when_eager(method: Callable[P, R]) -> Callable[P, R]:
     Inside `jit`, `vmap`, `grad` or `scan` its arguments are tracers and it runs as written,
     so traced programs are unchanged. Eagerly the program is compiled once per world
     configuration, method and argument shapes (the world is hashable and its methods
-    depend on its fields alone), and kept in a cache of EAGER_PROGRAMS entries.
+    depend on its fields alone), and kept in a cache of EAGER_PROGRAMS entries. Either way
+    each `CarState` argument is first checked against the world (`_check_state`).
     """
 
     @functools.wraps(method)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        world, *rest = args
+        for value in (*rest, *kwargs.values()):
+            if isinstance(value, CarState):
+                _check_state(world, value)  # type: ignore[arg-type]
         if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs))):
             return method(*args, **kwargs)
-        world, *rest = args
         program: Callable[..., R] = _eager_program(world, method)
         return program(*rest, **kwargs)
 
     return wrapper
+
+
+def _check_state(world: CarWorld, state: CarState) -> None:
+    """A clear error for a state of another world.
+
+    Only each array's last axes are checked, so a batch of states still passes where the
+    method broadcasts over it (`reached`, for one).
+    """
+    n, m = world.n_agents, world.n_obstacles
+    want = {"agents": (n, 4), "goals": (n, 2), "obstacles": (m, 2), "invalid_action": (n,)}
+    want |= {"slip": (n,)} | ({} if state.steer is None else {"steer": (n,)})
+    for name, tail in want.items():
+        shape = jnp.shape(getattr(state, name))
+        if shape[len(shape) - len(tail) :] != tail:
+            raise ValueError(
+                f"state.{name} has shape {shape}; this world (n_agents={n}, n_obstacles={m}) "
+                f"needs {tail}: is it a state of another world?"
+            )
 
 
 @functools.lru_cache(maxsize=EAGER_PROGRAMS)
