@@ -115,21 +115,28 @@ def _compiled_when_eager(method: Callable[P, R]) -> Callable[P, R]:
     so traced programs are unchanged. Eagerly the program is compiled once per world
     configuration, method and argument shapes (the world is hashable and its methods
     depend on its fields alone), and kept in a cache of EAGER_PROGRAMS entries. Either way
-    each `CarState` argument is first checked against the world (`_check_state`).
+    each `CarState` argument is checked against the world (`_check_state`) when the method
+    is traced, so an eager call whose program is cached pays nothing for it.
     """
 
     @functools.wraps(method)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
-        world, *rest = args
-        for value in (*rest, *kwargs.values()):
-            if isinstance(value, CarState):
-                _check_state(world, value)  # type: ignore[arg-type]
         if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs))):
-            return method(*args, **kwargs)
+            return _checked(method, *args, **kwargs)
+        world, *rest = args
         program: Callable[..., R] = _eager_program(world, method)
         return program(*rest, **kwargs)
 
     return wrapper
+
+
+def _checked(method: Callable[..., R], *args: Any, **kwargs: Any) -> R:
+    """`method(world, ...)` after `_check_state` of each `CarState` argument."""
+    world, *rest = args
+    for value in (*rest, *kwargs.values()):
+        if isinstance(value, CarState):
+            _check_state(world, value)
+    return method(*args, **kwargs)
 
 
 def _check_state(world: CarWorld, state: CarState) -> None:
@@ -152,7 +159,11 @@ def _check_state(world: CarWorld, state: CarState) -> None:
 
 @functools.lru_cache(maxsize=EAGER_PROGRAMS)
 def _eager_program(world: object, method: Callable[..., R]) -> Callable[..., R]:
-    return jax.jit(functools.partial(method, world))
+    @functools.wraps(method)  # the program keeps the method's name (compile logs, profiles)
+    def program(*args: Any, **kwargs: Any) -> R:
+        return _checked(method, world, *args, **kwargs)
+
+    return jax.jit(program)
 
 
 @dataclasses.dataclass(frozen=True)
