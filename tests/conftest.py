@@ -1,4 +1,8 @@
-"""Session setup: one JAX compilation cache for the whole run, and the hypothesis profiles.
+"""Session setup: the `mamps` command's CPU settings, one JAX compilation cache for the whole
+run, and the hypothesis profiles.
+
+The suite runs under `mamps.configure_cpu()`, as the `mamps` command and the benchmarks do
+(tests/test_cli.py checks in fresh interpreters that `import mamps` alone changes nothing).
 
 Most of the suite's time is XLA compilation, and many tests build the same program (the
 same world, policy and shield in an episode, a trainer iteration, a decision batch) as
@@ -24,11 +28,15 @@ import tempfile
 import jax
 from hypothesis import settings
 
+import mamps
+
+mamps.configure_cpu()  # before this process's first computation
+
 CACHE_ENV = "MAMPS_TEST_JAX_CACHE"
 COMPILE_LOG_ENV = "MAMPS_TEST_COMPILE_LOG"
 """Where set, each worker appends `test id <TAB> program <TAB> XLA compile seconds` for every
 program it compiles (not cache hits) to `$MAMPS_TEST_COMPILE_LOG.<worker>`: where the suite's
-time goes (see the README's "Not done yet")."""
+time goes (docs/tests.md)."""
 KEPT_CACHE_BYTES = 2 * 2**30
 """A kept cache larger than this is emptied when a run starts (JAX's own bound,
 `jax_compilation_cache_max_size`, needs the `filelock` package)."""

@@ -347,56 +347,77 @@ def test_train_in_a_disturbed_world_under_the_robust_shield(tmp_path, capsys):
 # ----------------------------------------------------------------------------- import
 
 
-def test_import_mamps_is_light_and_sets_synchronous_dispatch():
-    # In this process `import mamps` ran before any computation: JAX's CPU dispatch is
-    # synchronous unless the user opted out.
-    if os.environ.get("MAMPS_ASYNC_DISPATCH", "") in ("", "0"):
-        assert jax.config.values["jax_cpu_enable_async_dispatch"] is False
+def _python(code: str, env: dict[str, str]) -> list[str]:
+    """The lines a fresh interpreter prints for `code` (its last error line if it fails)."""
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+    )
+    return done.stdout.splitlines() or done.stderr.strip().splitlines()[-1:]
+
+
+def _environment(**extra: str) -> dict[str, str]:
+    unset = ("XLA_FLAGS", "MAMPS_SMALL_LOOP_BYTES", "MAMPS_ASYNC_DISPATCH")
+    return {**{k: v for k, v in os.environ.items() if k not in unset}, **extra}
+
+
+def test_import_mamps_is_light_and_changes_no_jax_setting():
     code = (
-        "import sys, jax, mamps\n"
+        "import os, sys, jax\n"
+        "before = (dict(jax.config.values), os.environ.get('XLA_FLAGS'))\n"
+        "import mamps\n"
+        "print((dict(jax.config.values), os.environ.get('XLA_FLAGS')) == before)\n"
         "heavy = ['optax', 'matplotlib', 'PIL', 'tyro', 'mamps.maddpg', 'mamps.render']\n"
         "print([m for m in heavy if m in sys.modules])\n"
-        "print(jax.config.values['jax_cpu_enable_async_dispatch'])\n"
         "assert callable(mamps.load_policy) and callable(mamps.pettingzoo_env)\n"
         "assert mamps.render.episode_gif and 'jaxmarl_env' in dir(mamps)\n"
         "print(sorted(m for m in ('optax', 'mamps.maddpg') if m in sys.modules))\n"
     )
-    env = {**os.environ, "MAMPS_ASYNC_DISPATCH": "1"}
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
-    )
-    assert done.stdout.splitlines() == ["[]", "True", "['mamps.maddpg', 'optax']"]
+    expected = ["True", "[]", "['mamps.maddpg', 'optax']"]
+    assert _python(code, _environment()) == expected
+    assert _python(code, _environment(XLA_FLAGS="--xla_cpu_enable_fast_math=false")) == expected
 
 
-def _flags_after_import(env: dict[str, str]) -> str:
-    code = "import os, mamps; print(repr(os.environ.get('XLA_FLAGS')))"
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+def _after_configure(call: str = "mamps.configure_cpu()", **env: str) -> list[str]:
+    code = (
+        "import os, jax, mamps\n"
+        f"{call}\n"
+        "print(repr(os.environ.get('XLA_FLAGS')))\n"
+        "print(jax.config.values['jax_cpu_enable_async_dispatch'])\n"
     )
-    return done.stdout.strip() or done.stderr.strip().splitlines()[-1]
+    return _python(code, _environment(**env))
 
 
 @pytest.mark.slow
-def test_import_mamps_sets_the_small_loop_threshold_unless_told_otherwise():
+def test_configure_cpu_sets_dispatch_and_the_small_loop_threshold_as_told():
     from mamps import SMALL_LOOP_BYTES
 
     option = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
-    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MAMPS_SMALL_LOOP_BYTES")}
-    assert _flags_after_import(base) == repr(f"{option}{SMALL_LOOP_BYTES}")
-    assert _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "4096"}) == repr(f"{option}4096")
-    assert _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "0"}) == "None"
+    ours = repr(f"{option}{SMALL_LOOP_BYTES}")
+    assert _after_configure() == [ours, "False"]
+    assert _after_configure(MAMPS_SMALL_LOOP_BYTES="4096") == [repr(f"{option}4096"), "False"]
+    assert _after_configure(MAMPS_SMALL_LOOP_BYTES="0") == ["None", "False"]
+    assert _after_configure(MAMPS_ASYNC_DISPATCH="1") == [ours, "True"]
+    told = "mamps.configure_cpu(small_loop_bytes=0, async_dispatch=True)"
+    assert _after_configure(told) == ["None", "True"]
     mine = "--xla_cpu_enable_fast_math=false"
-    assert _flags_after_import({**base, "XLA_FLAGS": mine}) == repr(
-        f"{mine} {option}{SMALL_LOOP_BYTES}"
-    )
+    assert _after_configure(XLA_FLAGS=mine)[0] == repr(f"{mine} {option}{SMALL_LOOP_BYTES}")
     theirs = "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"
-    assert _flags_after_import({**base, "XLA_FLAGS": theirs}) == repr(theirs)
-    bad = _flags_after_import({**base, "MAMPS_SMALL_LOOP_BYTES": "lots"})
-    assert bad.startswith("ValueError: MAMPS_SMALL_LOOP_BYTES='lots' is invalid")
+    assert _after_configure(XLA_FLAGS=theirs) == [repr(theirs), "False"]
+    bad = _after_configure(MAMPS_SMALL_LOOP_BYTES="lots")
+    assert bad[0].startswith("ValueError: MAMPS_SMALL_LOOP_BYTES='lots' is invalid")
+    negative = _after_configure("mamps.configure_cpu(small_loop_bytes=-1)")
+    assert negative[0].startswith("ValueError: small_loop_bytes=-1 must be >= 0")
+    # After the first computation the same settings again are a no-op; others are refused.
+    again = "mamps.configure_cpu(); jax.numpy.ones(2).block_until_ready(); mamps.configure_cpu()"
+    assert _after_configure(again) == [ours, "False"]
+    late = "jax.numpy.ones(2).block_until_ready(); mamps.configure_cpu()"
+    assert _after_configure(late)[0].startswith(
+        "RuntimeError: mamps.configure_cpu() must be called before JAX's first computation"
+    )
 
 
 def test_the_small_loop_threshold_puts_the_shield_loops_in_one_function():
-    # This process imported mamps before its first computation (conftest imports jax only).
+    # This process ran mamps.configure_cpu() before its first computation (tests/conftest.py).
     world = mamps.CarWorld(n_agents=4, n_obstacles=4)
     state = world.reset(jax.random.key(0))
     text = jax.jit(mamps.Shield(world)).lower(state, jnp.zeros((4, 2))).compile().as_text()

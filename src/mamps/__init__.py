@@ -1,26 +1,11 @@
 """mamps: provably safe multi-agent RL by multi-agent model predictive shielding, in JAX.
 
-`import mamps` loads the world and the shield only; the trainer, the renderer and the
-environment adapters (`load_policy`, `render`, `pettingzoo_env`, `jaxmarl_env`) load on
-first use.
+`import mamps` loads the world and the shield only, and changes nothing in the process's
+JAX or XLA settings. The trainer, the renderer and the environment adapters (`load_policy`,
+`render`, `pettingzoo_env`, `jaxmarl_env`) load on first use.
 
-It also sets two of JAX's CPU defaults for small programs with loops, such as a batch-1
-shield decision (measured in docs/shield.md), both read when JAX's CPU backend starts, so
-they apply when `mamps` is imported before the first computation:
-
-- CPU async dispatch off: handing each small call to a worker thread costs tens of
-  microseconds. `MAMPS_ASYNC_DISPATCH=1` before the import keeps JAX's default (or
-  `jax.config.update("jax_cpu_enable_async_dispatch", True)` after it, before the first
-  computation).
-- XLA's small-while-loop threshold raised from 1 KiB to SMALL_LOOP_BYTES: XLA compiles a
-  while loop whose one iteration touches fewer bytes into one function instead of running
-  its body kernel by kernel, which makes the shield's backup rollouts at N <= 16 about 1.2x
-  faster; big loops (training, batched evaluation) are not touched. `MAMPS_SMALL_LOOP_BYTES`
-  before the import sets another threshold, `MAMPS_SMALL_LOOP_BYTES=0` keeps XLA's. It is
-  appended to `XLA_FLAGS`, and left alone where `XLA_FLAGS` already sets
-  `--xla_backend_extra_options`. XLA then compiles those loops differently, and float32
-  results can differ in the last bit from XLA's threshold (an episode then diverges from
-  where they first differ): a seed reproduces an episode bit for bit under one setting.
+`configure_cpu()` is the one opt-in setting for small programs with loops, such as a
+batch-1 shield decision in a control loop; the `mamps` command and the benchmarks call it.
 """
 
 from __future__ import annotations
@@ -29,34 +14,80 @@ import importlib
 import os
 from typing import TYPE_CHECKING, Any
 
+from mamps.cars import CarState, CarWorld
+from mamps.shield import Shield, ShieldInfo, check_system, is_recoverable
+from mamps.system import MultiAgentSystem
+
 SMALL_LOOP_BYTES = 65536
-"""XLA's small-while-loop threshold (bytes per iteration) that `import mamps` sets."""
+"""The small-while-loop threshold (bytes per iteration) that `configure_cpu` sets by default."""
+
+SMALL_LOOP_ENV = "MAMPS_SMALL_LOOP_BYTES"
+"""Overrides `configure_cpu`'s default threshold (0: keep XLA's), for the `mamps` command."""
+
+ASYNC_DISPATCH_ENV = "MAMPS_ASYNC_DISPATCH"
+"""Set to 1 to keep JAX's asynchronous CPU dispatch under `configure_cpu`'s defaults."""
+
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
 
-def _cpu_defaults() -> None:
-    """Synchronous CPU dispatch and small loops in one function, unless the user chose."""
-    bytes_ = os.environ.get("MAMPS_SMALL_LOOP_BYTES", "").strip() or str(SMALL_LOOP_BYTES)
-    if not bytes_.isdigit():
-        raise ValueError(
-            f"MAMPS_SMALL_LOOP_BYTES={bytes_!r} is invalid: it must be a whole number of "
-            "bytes (0 keeps XLA's threshold)."
-        )
-    flags = os.environ.get("XLA_FLAGS", "")
-    if int(bytes_) > 0 and "xla_backend_extra_options" not in flags:
-        option = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={bytes_}"
-        os.environ["XLA_FLAGS"] = f"{flags} {option}".strip()  # read when XLA first compiles
-    if os.environ.get("MAMPS_ASYNC_DISPATCH", "") not in ("", "0"):
-        return
+def configure_cpu(
+    *, small_loop_bytes: int | None = None, async_dispatch: bool | None = None
+) -> None:
+    """Set JAX's CPU defaults for small programs with loops; call before JAX first computes.
+
+    Two settings, both read when JAX's CPU backend starts:
+
+    - `async_dispatch=False` turns CPU async dispatch off: handing each small call to a
+      worker thread costs tens of microseconds, more than a batch-1 decision's own work.
+    - `small_loop_bytes` raises XLA's small-while-loop threshold (1 KiB) to that many bytes
+      per iteration (appended to `XLA_FLAGS`): XLA then compiles a loop whose iteration
+      touches fewer bytes into one function instead of running its body kernel by kernel,
+      which makes the shield's backup rollouts at N <= 16 faster (docs/benchmarks.md). 0
+      keeps XLA's threshold. It is left alone where `XLA_FLAGS` already sets
+      `--xla_backend_extra_options`.
+
+    Defaults: `small_loop_bytes` from `$MAMPS_SMALL_LOOP_BYTES`, else `SMALL_LOOP_BYTES`;
+    `async_dispatch` True if `$MAMPS_ASYNC_DISPATCH` is 1, else False. The threshold changes
+    how XLA compiles those loops, and with it float32 results in the last bit: a seed
+    reproduces an episode bit for bit under one setting.
+
+    Raises:
+        ValueError: a threshold that is not a whole number of bytes.
+        RuntimeError: JAX has already started its backends with other settings.
+    """
+    if small_loop_bytes is None:
+        text = os.environ.get(SMALL_LOOP_ENV, "").strip() or str(SMALL_LOOP_BYTES)
+        if not text.isdigit():
+            raise ValueError(
+                f"{SMALL_LOOP_ENV}={text!r} is invalid: it must be a whole number of bytes "
+                "(0 keeps XLA's threshold)."
+            )
+        small_loop_bytes = int(text)
+    if isinstance(small_loop_bytes, bool) or not isinstance(small_loop_bytes, int):
+        raise ValueError(f"small_loop_bytes={small_loop_bytes!r} must be an int (bytes).")
+    if small_loop_bytes < 0:
+        raise ValueError(f"small_loop_bytes={small_loop_bytes} must be >= 0 (0 keeps XLA's).")
+    if async_dispatch is None:
+        async_dispatch = os.environ.get(ASYNC_DISPATCH_ENV, "") not in ("", "0")
+
     import jax
+    from jax._src import xla_bridge
 
-    jax.config.update("jax_cpu_enable_async_dispatch", False)  # read when the backend starts
+    flags = os.environ.get("XLA_FLAGS", "")
+    option = f"--xla_backend_extra_options={_SMALL_LOOP_OPTION}={small_loop_bytes}"
+    wants_flag = small_loop_bytes > 0 and "xla_backend_extra_options" not in flags
+    wants_dispatch = jax.config.values["jax_cpu_enable_async_dispatch"] != async_dispatch
+    if not (wants_flag or wants_dispatch):
+        return  # already configured (or the user's XLA_FLAGS choose the loop options)
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "mamps.configure_cpu() must be called before JAX's first computation: JAX's CPU "
+            "backend has already started, and it reads these settings when it starts."
+        )
+    if wants_flag:
+        os.environ["XLA_FLAGS"] = f"{flags} {option}".strip()
+    jax.config.update("jax_cpu_enable_async_dispatch", async_dispatch)
 
-
-_cpu_defaults()
-
-from mamps.cars import CarState, CarWorld  # noqa: E402
-from mamps.shield import Shield, ShieldInfo, check_system, is_recoverable  # noqa: E402
-from mamps.system import MultiAgentSystem  # noqa: E402
 
 if TYPE_CHECKING:
     from mamps import render
@@ -95,6 +126,7 @@ __all__ = [
     "Shield",
     "ShieldInfo",
     "check_system",
+    "configure_cpu",
     "is_recoverable",
     "jaxmarl_env",
     "load_policy",

@@ -4,10 +4,15 @@ A refusal of the user's input (a `ValueError`: a bad flag value, an unknown poli
 too small, a corrupted checkpoint, an output that exists) prints `mamps: error: MESSAGE` on
 stderr and exits with status 2; any other failure prints the same way and exits with 1.
 `--debug` anywhere on the command line, or `MAMPS_DEBUG=1`, shows the traceback instead.
+
+The command runs under `mamps.configure_cpu()` (synchronous CPU dispatch, XLA's small loops
+in one function); `MAMPS_SMALL_LOOP_BYTES=0` and `MAMPS_ASYNC_DISPATCH=1` keep JAX's and
+XLA's defaults.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -25,6 +30,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     debug = "--debug" in args or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     args = [a for a in args if a != "--debug"]
     try:
+        _configure()
         _run(args)
     except KeyboardInterrupt:
         if debug:
@@ -40,6 +46,18 @@ def main(argv: Sequence[str] | None = None) -> None:
             status, message = 1, f"{type(err).__name__}: {err} (--debug shows the traceback)"
         print(f"mamps: error: {message}", file=sys.stderr)
         raise SystemExit(status) from None
+
+
+def _configure() -> None:
+    """`mamps.configure_cpu()`, unless this process has computed already.
+
+    `main` called from a program that has run JAX keeps that program's settings (they change
+    speed only).
+    """
+    import mamps
+
+    with contextlib.suppress(RuntimeError):
+        mamps.configure_cpu()
 
 
 def _run(args: list[str]) -> Any:
