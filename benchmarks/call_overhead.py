@@ -1,7 +1,7 @@
 """What one batch-1 jitted call costs before any shield work: outputs, their pytree type, a start.
 
-A shield decision at batch 1 is mostly the cost of one XLA execution (README, "Not done yet").
-This times, in one process (separate interpreters of one script differ by up to 2.5x on the
+A shield decision at batch 1 is mostly the cost of one XLA execution (docs/benchmarks.md).
+This times, in one process (separate interpreters of one script differ by up to 2.5x on a
 2-core machine) and in blocks of consecutive calls in a rotating order, trivial jitted
 functions of the shield's arguments that return the shield's outputs in different forms, and
 the shield itself at a stable start (no rollout runs) and on mid-episode states of the README
@@ -81,6 +81,7 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=4000, help="calls per function and round")
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
+    mamps.configure_cpu()
 
     world = mamps.CarWorld(n_agents=4, n_obstacles=4)
     shield = jax.jit(mamps.Shield(world, method="mamps"))
@@ -102,7 +103,7 @@ def main() -> None:
 
     calls["shield, README loop states"] = shield_mid
     # XLA's CPU runtime allocates a placeholder for each value of a reduce op's reducer on
-    # every execution (docs/shield.md, "Speed"): 40 reduce ops against the same 40 unrolled
+    # every execution (docs/benchmarks.md): 40 reduce ops against the same 40 unrolled
     rows = jnp.linspace(0, 1, 32).reshape(4, 8)
     for name, fold in (("40 jnp.any (4, 8)", jnp.any), ("40 unrolled any (4, 8)", unrolled_any)):
         jitted = reductions(fold)

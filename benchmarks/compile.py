@@ -35,9 +35,9 @@ VARIANTS: dict[str, dict[str, str]] = {
     "split-1": {"XLA_FLAGS": "--xla_cpu_parallel_codegen_split_count=1"},
     "xla-loops": {"MAMPS_SMALL_LOOP_BYTES": "0"},
 }
-"""Each variant's environment: `XLA_FLAGS` added to the environment's (mamps adds its
-small-loop threshold to these as usual), other variables set; "xla-loops" keeps XLA's own
-small-while-loop threshold (mamps/__init__.py)."""
+"""Each variant's environment: `XLA_FLAGS` added to the environment's (`mamps.configure_cpu()`
+adds its small-loop threshold to these), other variables set; "xla-loops" keeps XLA's own
+small-while-loop threshold."""
 
 
 def _digest(tree: Any) -> str:
@@ -122,6 +122,9 @@ def _programs() -> dict[str, Any]:
 
 
 def child() -> None:
+    import mamps
+
+    mamps.configure_cpu()
     results = {name: make() for name, make in _programs().items()}
     print(json.dumps(results))
 

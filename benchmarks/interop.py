@@ -22,7 +22,6 @@ episode) until each has run `--seconds`, after a warm-up (no compilation is time
 change in the machine's other load falls on both alike. For PettingZoo the median time of
 one step is printed too, which the scheduler's pauses on a loaded machine move much less
 than the rates. The load average is printed: rates on a shared machine move with it.
-Target (issue 12): a shielded (MAMPS) 4A4O PettingZoo step at >= 5,000 steps/s.
 """
 
 from __future__ import annotations
@@ -40,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mamps
 from mamps import CarWorld
 from mamps.episode import shielded_step
 from mamps.interop.jaxmarl import jaxmarl_env
@@ -47,8 +47,6 @@ from mamps.interop.pettingzoo import pettingzoo_env
 
 N_AGENTS, N_OBSTACLES = 4, 4
 SHIELDS: tuple[str | None, ...] = (None, "naive", "mamps")
-TARGET = 5_000
-"""Shielded (MAMPS) 4A4O PettingZoo env.step steps/s (issue 12)."""
 POOL = 4096
 """Pre-drawn action dicts cycled through by the PettingZoo loops."""
 
@@ -224,6 +222,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0, help="time spent in each loop")
     parser.add_argument("--envs", type=int, default=64, help="vmapped JaxMARL worlds")
     args = parser.parse_args()
+    mamps.configure_cpu()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, "
@@ -253,10 +252,9 @@ def main() -> None:
             flush=True,
         )
         if shield == "mamps":
-            met = "met" if env.rate >= TARGET else "NOT met"
             mamps_line = (
-                f"target: shielded (MAMPS) env.step >= {TARGET:,} steps/s: {met} "
-                f"({env.rate:,.0f}/s; {1e6 / env.median_us:,.0f}/s at the median step time)"
+                f"shielded (MAMPS) env.step: {env.rate:,.0f}/s; "
+                f"{1e6 / env.median_us:,.0f}/s at the median step time"
             )
 
     print(f"\nJaxMARL `jax.jit(jax.vmap(env.step))` in a scan, {args.envs} worlds:\n")

@@ -18,9 +18,6 @@ the same states:
 
 The decisions of the two brake rows are compared on every state (they must be equal). A
 log-log plot of decision time against N is written to `--plot` (docs/scale.png).
-
-Targets (issue 11, this 2-core machine, idle): N = 1024: median <= 25 ms; N = 256: <= 5 ms;
-from 256 to 1024 at most 6x; N = 4 no slower than before (35 us).
 """
 
 from __future__ import annotations
@@ -35,6 +32,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+import mamps
 from mamps import CarState, CarWorld, Shield
 from mamps.baselines import goal_policy
 from mamps.evaluate import decision_latency
@@ -89,7 +87,7 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, default=Path("docs/scale.png"))
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = parser.parse_args()
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    mamps.configure_cpu()
 
     rows: list[dict] = []
     print(f"{'N':>5} {'path':<20} {'median ms':>10} {'p99 ms':>9} {'checks':>7} {'vs dense':>9}")

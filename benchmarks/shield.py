@@ -12,11 +12,11 @@ Before anything is timed, the JAX decisions are compared with tests/reference_sh
 jit-compiled call on one state, `block_until_ready`, cycling through the states; median and
 p99 over `--calls` calls after a warm-up.
 
-Two paths are reported. The synchronous path: this process sets
-`jax_cpu_enable_async_dispatch=False` itself (every row but the README's). The README path:
-fresh child interpreters that set no JAX flag, only `import mamps` (which turns async
+Two paths are reported. The synchronous path: this process runs `mamps.configure_cpu()`
+(every row but the README's). The README path: fresh child interpreters that run the
+README's shielding loop verbatim, `mamps.configure_cpu()` included (which turns async
 dispatch off unless `MAMPS_ASYNC_DISPATCH=1` and raises XLA's small-while-loop threshold
-unless `MAMPS_SMALL_LOOP_BYTES=0`), run the README's "Shielding any policy" loop verbatim
+unless `MAMPS_SMALL_LOOP_BYTES=0`)
 (the full-throttle policy, 300 steps per episode, eager `world.step`) and time each
 `shield(state, proposed)` call and a trivial jitted call of the same arguments (the floor),
 each two ways: waited (`block_until_ready` on the outputs, as every other row) and as
@@ -30,9 +30,6 @@ The shield's fast paths (`CarWorld.backup_step`, the fused backup step, and
 `CarWorld.recovers_within`, the early decision; docs/shield.md) are compared with the same
 world without them (`Plain`: the same decisions, checked here too) on the N=4 states, in this
 process and in the README child.
-
-Targets: median <= 50 us at N=4, M=4 (batch 1) on both paths (issues 3 and 13) and >= 100x
-the NumPy version; <= 2 ms per decision at N=64.
 """
 
 from __future__ import annotations
@@ -214,7 +211,7 @@ class Table:
 
 
 def readme_loop(episodes: int, explain: bool = False) -> dict[str, np.ndarray]:
-    """The README's "Shielding any policy" loop; the time of each shield decision (us).
+    """The README's shielding loop; the time of each shield decision (us).
 
     The loop is the README's, line for line (a few episodes with keys 0, 1, ...), except that
     the policy's proposal is computed before the timed calls. It times the README's
@@ -280,7 +277,7 @@ def readme_loop(episodes: int, explain: bool = False) -> dict[str, np.ndarray]:
 
 def pytree_costs(world: CarWorld, calls: int) -> tuple[tuple[float, float], ...]:
     """Median us to flatten and to rebuild a `CarState` (a `mamps.records.record`) and the
-    same fields as an `equinox.Module` (what `CarState` was until session 13), interleaved.
+    same fields as an `equinox.Module` (the alternative to a record), interleaved.
 
     jit does both for every argument and output of every call (the README loop's shield call
     flattens a state and rebuilds a `ShieldInfo`)."""
@@ -316,12 +313,12 @@ def pytree_costs(world: CarWorld, calls: int) -> tuple[tuple[float, float], ...]
 
 
 README_PATHS: dict[str, dict[str, str]] = {
-    "`import mamps` defaults": {},
+    "configure_cpu() defaults": {},
     "MAMPS_SMALL_LOOP_BYTES=0": {"MAMPS_SMALL_LOOP_BYTES": "0"},
     "MAMPS_ASYNC_DISPATCH=1": {"MAMPS_ASYNC_DISPATCH": "1"},
 }
-"""The README child's environments: mamps's defaults, XLA's small-loop threshold, JAX's
-default (asynchronous) dispatch."""
+"""The README child's environments: `mamps.configure_cpu()`'s defaults, XLA's small-loop
+threshold, JAX's default (asynchronous) dispatch."""
 
 
 def readme_loop_states(world: CarWorld, episodes: int) -> tuple[CarState, jax.Array]:
@@ -367,7 +364,8 @@ def rollout_work(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
 
 
 def readme_child(calls: int, path: str, loop_only: bool) -> dict[str, Any]:
-    """The README path in a fresh interpreter: only `import mamps`'s settings (and `path`'s)."""
+    """The README path in a fresh interpreter: `mamps.configure_cpu()` (under `path`'s
+    environment) and nothing else."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAMPS_")}
     env.pop("XLA_FLAGS", None)
     env.update(README_PATHS[path])
@@ -422,12 +420,12 @@ def main() -> None:
     parser.add_argument("--readme-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--loop-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.readme_child:  # the README path: no JAX flag set here
+    if args.readme_child:  # the README path: its loop's own mamps.configure_cpu()
+        mamps.configure_cpu()
         run_readme_child(args.calls, args.loop_only)
         return
-    # The synchronous path, whatever `import mamps` did. Read when the CPU backend starts,
-    # so before any computation.
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    # The synchronous path, whatever the environment asks: before any computation.
+    mamps.configure_cpu(async_dispatch=False)
 
     world4 = CarWorld(n_agents=4, n_obstacles=4)
     states4, proposed4 = mid_episode_states(world4, episodes=16, steps=300, every=10)
@@ -443,7 +441,7 @@ def main() -> None:
 
     med, p99 = decision_latency(shield4, states4, proposed4, args.calls)
     np_med = numpy_latency_us(world4, states4, proposed4, count=40)
-    note = f"{np_med / med:.0f}x faster; targets <= 50 us, >= 100x"
+    note = f"{np_med / med:.0f}x faster"
     table.add("mamps N=4 M=4, batch 1, median / p99 (us)", f"{med:.1f} / {p99:.1f}",
               f"{np_med:.0f} (median)", note)  # fmt: skip
     # The README path: fresh interpreters, alternating the environments `--readme-runs` times
@@ -452,7 +450,7 @@ def main() -> None:
     for run in range(args.readme_runs):
         for path in README_PATHS:
             runs[path].append(readme_child(args.calls, path, loop_only=run > 0))
-    base = float(np.median([r["waited"]["median"] for r in runs["`import mamps` defaults"]]))
+    base = float(np.median([r["waited"]["median"] for r in runs["configure_cpu() defaults"]]))
     for path, results in runs.items():
         first = results[0]
         assert first["async"] == (path == "MAMPS_ASYNC_DISPATCH=1"), first
@@ -475,8 +473,7 @@ def main() -> None:
         else:
             written = f"{median('as written'):.1f} / {median('as written', 'p99'):.1f}"
         table.add(f"README loop, fresh interpreter, {path}, as written (us)", written, "",
-                  "the call alone; its outputs were computed when it returned"
-                  + ("; target <= 50 us" if not README_PATHS[path] else ""))  # fmt: skip
+                  "the call alone; its outputs were computed when it returned")  # fmt: skip
         table.add(f"a trivial jitted call of the same arguments there, {path} (us)",
                   f"{floor:.1f} waited, {median('floor as written'):.1f} as written", "",
                   "the floor of any call in that loop")  # fmt: skip
@@ -538,9 +535,8 @@ def main() -> None:
         calls = max(200, args.calls // (4 if n <= 16 else 25))
         med, p99 = decision_latency(Shield(world, "mamps"), states, proposed, calls)
         np_med = numpy_latency_us(world, states, proposed, count=5 if n <= 16 else 2)
-        note = "target <= 2 ms" if n == 64 else ""
         table.add(f"mamps N={n} M={m} arena {half}, batch 1 (us)", f"{med:.0f} / {p99:.0f}",
-                  f"{np_med:.0f}", note)  # fmt: skip
+                  f"{np_med:.0f}")  # fmt: skip
 
     for n in (4,) + (() if args.quick else (8,)):
         world = CarWorld(n_agents=n, n_obstacles=4, arena_half_width=1.0 if n <= 4 else 1.2)

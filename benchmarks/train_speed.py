@@ -3,8 +3,8 @@ preset) and of batched evaluation episodes (unshielded and under MAMPS).
 
 Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --iters 20]
 
-`import mamps` turns JAX's CPU async dispatch off (see `mamps/__init__.py`); run with
-`MAMPS_ASYNC_DISPATCH=1` to measure JAX's default (async) instead. The first line says which.
+The first line says which JAX CPU dispatch the timings ran under: synchronous (the default
+of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's default).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import time
 
 import jax
 
+import mamps
 from mamps.baselines import goal_policy
 from mamps.cars import CarWorld
 from mamps.episode import episode_fn, episode_keys
@@ -66,6 +67,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--repeats", type=int, default=3, help="timed evaluation runs")
     args = parser.parse_args()
+    mamps.configure_cpu()
     dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
     print(f"# JAX CPU dispatch: {dispatch}")
     world = CarWorld(n_agents=args.agents, n_obstacles=args.obstacles)

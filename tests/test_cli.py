@@ -208,7 +208,7 @@ def test_every_trainer_field_is_a_flag_with_the_preset_as_default(capsys):
     for flag in ("--agents", "--arena-half-width", "--safety", "--margin", "--backup", "--steps"):
         assert flag in help_text
     base = ["train", "--agents", "4", "--obstacles", "4", "--out", "runs/x"]
-    # The README's reproducible command gives the config it gave before tyro built it.
+    # The README's reproducible command gives the preset's config, field for field.
     cmd = parse([*base, "--steps", "1550080", "--eval-episodes", "128"])
     assert isinstance(cmd, TrainCommand)
     assert cmd.trainer.config() == preset("default", 4, total_steps=1550080, eval_episodes=128)

@@ -1,11 +1,12 @@
 """The shield's fast paths decide exactly as the plain rollout.
 
-Three speed-ups of a swerve rollout step (docs/shield.md, "Speed"): the swerve's nearest
+Three speed-ups of a swerve rollout step (docs/benchmarks.md): the swerve's nearest
 object by one variadic reduction (`CarWorld._swerve_steer`, N + M <= 16), the fused
 `CarWorld.backup_step` and the early decision `CarWorld.recovers_within`. Each must leave every
 decision (use_learned, recoverable, certified, iterations, actions) the same bit for bit.
 `Plain` below is the car world without them: the swerve by min-reductions (the formulation
-it had before), `step(state, backup(state))`, and no early decision.
+`_swerve_steer` takes beyond 16 neighbours), `step(state, backup(state))`, and no early
+decision.
 """
 
 from __future__ import annotations

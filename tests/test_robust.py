@@ -1,10 +1,10 @@
-"""Robust MAMPS: the guarantee under slips within the declared bound (issue 14).
+"""Robust MAMPS: the guarantee under slips within the declared bound.
 
 A `CarWorld(disturbance=D)` moves each car after its Euler update by any slip of length
 <= D v dt; a shield simulating a world with bound D2 certifies only what is recoverable for
 every slip up to D2. Tested here: the robust Theorem 1 as a hypothesis property (stable
 starts, hostile policies, adversarial and random slips: never unsafe, always certified),
-that D = 0 is today's world and shield bit for bit, that a shield assuming less than the
+that D = 0 is the exact world and shield bit for bit, that a shield assuming less than the
 world does (D2 < D) lets a car be pushed into an obstacle, the swerve's determinacy rule, and
 the command line's flags, records and refusals.
 """
@@ -92,7 +92,7 @@ def test_robust_theorem_1(backup, disturbance, mode, seed):
     """From stable starts, under slips within the bound: never unsafe, every step certified.
 
     The adversarial policy (full throttle at the nearest car) keeps the shield at work on
-    every step; the NaN policy is in the experiment (docs/robust).
+    every step; the NaN policy is in the experiment (docs/robust.md).
     """
     policy = "adversarial"
     run = robust_episodes(backup, mode, disturbance, policy)

@@ -839,7 +839,7 @@ class Line:
     n_agents = 3
     action_dim = 1
     # |v| <= 2, dv = 0.05 per step: 40 steps in exact arithmetic, but 0.05 is not a float32
-    # power of two and braking from 2 lands on 0 only after 41 (check_system found this)
+    # power of two and braking from 2 lands on 0 only after 41 (check_system reports it)
     recovery_horizon = 42
 
     def step(self, state: jax.Array, actions: jax.Array) -> jax.Array:

@@ -24,19 +24,19 @@ GOLDEN_DIGESTS = (
     "7da860e4b764807a0ab493bc752a0525b28e950050d409772b16029e0eb2431c",
     "604a6accc694ca07226166b17cd7d8e18e75e2bdb0f6bd25c5a65da1a57a2ddf",
 )
-"""The digest as the code gave it (session 4), one per CPU kind seen: XLA's CPU code for the
+"""SHA-256 of every array of the training state after 4 iterations of `GOLDEN` (see `_digest`)
+as the trainer of commit 2604eab, which has no shield option, computes it: training without
+a shield gives it bit for bit. One digest per CPU kind seen: XLA's CPU code for the
 networks' matmuls and reductions differs with the vector instructions it targets (the
-first on the machine it was recorded on; the second on an AMD EPYC with AVX2 and no
-AVX-512, where the same commit gives it)."""
-"""SHA-256 of every array of the training state after 4 iterations of `GOLDEN`, computed with
-the trainer before shielded training existed (commit 2604eab)."""
+first is the recording machine's; the second an AMD EPYC's with AVX2 and no AVX-512, at the
+same commit)."""
 
 
 def _digest(state) -> str:
     """SHA-256 of every array of the training state, the worlds' slips left out.
 
-    `CarState.slip` (robust MAMPS) came after the golden digest; in an undisturbed world it
-    is all zero, checked here, so the digest still tests everything that was there.
+    `CarState.slip` (robust MAMPS) is not in commit 2604eab's state; in an undisturbed world
+    it is all zero, checked here, so the digest covers every array that state has.
     """
     h = hashlib.sha256()
     arrays = eqx.filter(state, eqx.is_array)

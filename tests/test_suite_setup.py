@@ -2,10 +2,10 @@
 
 Several modules keep an expensive compiled program or state batch in a module-level cache and
 mark the tests that share it with one `xdist_group`, so that `--dist loadgroup` (the
-Makefile's) runs them in one worker and the program compiles once. With pytest-xdist 3.8
-under pytest 9.2 the groups were silently ignored (xdist renamed the node ids through an
-attribute pytest 9 no longer reads), which cost the suite minutes without failing anything:
-these two tests fail if a group is split again.
+Makefile's) runs them in one worker and the program compiles once. pytest-xdist 3.8 under
+pytest 9.2 ignores the groups silently (xdist renames the node ids through an attribute
+pytest 9 does not read; hence pytest-xdist >= 3.9 in pyproject.toml), which costs the suite
+minutes without failing anything: these two tests fail if a group is split.
 """
 
 from __future__ import annotations

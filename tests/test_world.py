@@ -74,7 +74,7 @@ def random_actions(world: CarWorld, seed: int, shape: tuple[int, ...]) -> np.nda
 
 
 def literal_step(world: CarWorld, agents: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """The issue's equations, transcribed one agent at a time in float64 Python."""
+    """The world's Euler step (clipping, NaN as the brake), one agent at a time in float64."""
     out = []
     for (x, y, v, theta), (accel, steer) in zip(agents.tolist(), actions.tolist(), strict=True):
         if not (math.isfinite(accel) and math.isfinite(steer)):
@@ -1046,8 +1046,9 @@ def test_eager_calls_run_one_compiled_program_with_the_traced_values() -> None:
 
 
 def test_car_state_is_a_record_that_jax_rebuilds_as_given() -> None:
-    """CarState (and ShieldInfo) are `mamps.records.record`s: C++-flattened, frozen, every
-    field a leaf, the slip default only where slip is omitted (never on a rebuild)."""
+    """CarState is a `mamps.records.record`: C++-flattened, frozen, every field a leaf, the
+    slip default only where slip is omitted (never on a rebuild); ShieldInfo (a NamedTuple)
+    is a pytree of its four fields."""
     from mamps.shield import ShieldInfo
 
     world = CarWorld(n_agents=3, n_obstacles=2, backup_policy="committed")

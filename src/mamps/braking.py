@@ -53,8 +53,8 @@ CONTACT_CHUNK = 16
 """Rollout steps per iteration of the contact test's inner loop."""
 TRAJECTORY_UNROLL = 4
 """Braking steps unrolled per iteration of the trajectories' inner scan (of CONTACT_CHUNK).
-Against all 16 unrolled (session 9, the same decisions bit for bit): a broad-phase shield
-compiles about 1 s faster (N = 64: 6.0 -> 5.0 s, N = 256: 7.7 -> 6.0 s) and a recovery
+Against unrolling all 16 (the same decisions bit for bit), a broad-phase shield compiles
+about 1 s faster (N = 64: 5.0 s against 6.0 s, N = 256: 6.0 s against 7.7 s) and a recovery
 check runs in 0.87x / 0.95x / 1.00x the time at N = 64 / 256 / 1024 (interleaved calls)."""
 PAIR_BLOCK = 128
 """Pairs per iteration of the contact test's outer loop: its cost follows the pairs a state

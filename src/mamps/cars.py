@@ -110,7 +110,7 @@ def _compiled_when_eager(method: Callable[P, R]) -> Callable[P, R]:
     """`method` as one compiled program when called outside a trace; itself inside one.
 
     Called op by op, a world method dispatches dozens of tiny XLA operations (a README loop
-    iteration with eager `observe`, `step` and `safe` took about 25 ms; jitted, about 0.4 ms).
+    iteration with eager `observe`, `step` and `safe` takes about 25 ms; jitted, about 0.4 ms).
     Inside `jit`, `vmap`, `grad` or `scan` its arguments are tracers and it runs as written,
     so traced programs are unchanged. Eagerly the program is compiled once per world
     configuration, method and argument shapes (the world is hashable and its methods
@@ -220,9 +220,9 @@ class CarWorld:
     keeps that steering until it stops (the state's `steer` remembers it; a policy's own
     full lock does not commit): its steering then no longer depends on the positions, so a
     shield assuming a slip bound (`disturbance` > 0) can trust its rollouts where the
-    swerve's would be uncertain (measured in the README's "Robust MAMPS"). All stop within
-    `recovery_horizon` and keep a car at rest at rest. The default is "swerve" (measured in
-    docs/shield.md); "brake" is the paper's."""
+    swerve's would be uncertain (docs/robust.md). All stop within `recovery_horizon` and
+    keep a car at rest at rest. The default is "swerve" (its liveness against the brake:
+    docs/backups.md); "brake" is the paper's."""
     swerve_slow_speed: float = 1.0
     """At or below this speed the swerve, while it steers, brakes at only
     `swerve_decel_fraction` of max_accel, so that a slow car turns further before it stops."""
@@ -552,7 +552,7 @@ class CarWorld:
         D v dt, plus a float32 rounding allowance of SLIP_ROUNDING (1 + |x| + |y|) for a
         moving car: two predictions from positions a slip apart round differently by a few
         ulps per step, and the allowance keeps the prediction from the next real state inside
-        the one made from this state (the robust Theorem 1's induction; docs/shield.md).
+        the one made from this state (the robust Theorem 1's induction; docs/robust.md).
         """
         p, v = state.positions, state.speeds
         scale = F32(1) + jnp.abs(p[:, 0]) + jnp.abs(p[:, 1])
@@ -601,9 +601,9 @@ class CarWorld:
         COND_MIN_AGENTS agents or more one `lax.cond` over the whole batch skips XLA's sin and
         cos when every heading is in range (always, in practice: a car turning as hard as it
         can takes over 10,000 steps to wind up 8192 rad), and XLA fuses the step into one
-        polynomial kernel. That made a batch-1024 step about 2.3x faster
-        (benchmarks/world_step.py, session 3). Autodiff sees the plain formula with jnp.sin
-        and jnp.cos.
+        polynomial kernel, which makes a batch-1024 step about 2.3x faster than computing
+        both and selecting (benchmarks/world_step.py). Autodiff sees the plain formula with
+        jnp.sin and jnp.cos.
         """
         sincos = _sincos if sincos is None else sincos
 
@@ -642,7 +642,7 @@ class CarWorld:
         """The tangent of a clipped steering angle, to float32 accuracy.
 
         XLA's CPU `tan` is a slow scalar path (about 7x `sin`, measured with jax 0.10.2), and
-        it was most of the cost of a batched step. With max_steer <= pi/4 (the default) the
+        would be most of the cost of a batched step. With max_steer <= pi/4 (the default) the
         argument never needs range reduction, so Cephes' single-precision polynomial
         (`_tan_quarter_pi`) gives the same values to about 1 ulp; wider steering falls back
         to `jnp.tan`.
@@ -684,10 +684,10 @@ class CarWorld:
 
         The nearest is the first index at the smallest distance (argmin's choice). With up
         to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
-        whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 went
-        from 0.61 to 0.48 us); with more, plain min-reductions, since XLA's CPU variadic
-        reduction is a slow scalar path on long rows (argmin cost 23x a braking rollout step
-        at N = 64). Both give the same steering bit for bit.
+        whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 takes
+        0.48 us against 0.61 us with separate reductions); with more, plain min-reductions,
+        as XLA's CPU variadic reduction is a slow scalar path on long rows (argmin costs 23x
+        a braking rollout step at N = 64). Both give the same steering bit for bit.
         """
         mask, dx, dy, ahead, left = self._in_car_frames(state)
         candidate = mask & (ahead > 0)
@@ -739,8 +739,8 @@ class CarWorld:
         and clipping leave them as they are; this skips them (two of the dozen kernels of a
         rollout step at N = 4). With a disturbance it is `step` itself. The Euler step takes
         its sin and cos from `_sincos_branching`, as the swerve's steering does, which leaves
-        out XLA's (same values; 12 us of a 70 us batch-1 decision in the README loop, session
-        14).
+        out XLA's (same values; XLA's take 12 us of a 70 us batch-1 decision in the README
+        loop).
         """
         actions = self.backup(state)
         if self.disturbance > 0:
@@ -842,7 +842,7 @@ class CarWorld:
         The mask leaves out each agent itself. Agents and obstacles are tested as one
         (N, N + M) matrix of neighbours. Besides being one kernel instead of two, this avoids
         a slow path of XLA's CPU backend: the self-pairwise (N, N) kernel `p_i - p_j` of one
-        array against itself ran 3-5x slower than the same work against the concatenated
+        array against itself runs 3-5x slower than the same work against the concatenated
         neighbours (measured at N = 64 with jax 0.10.2: 20-35 us against 6.8 us per swept
         check, obstacles included).
         """
@@ -1154,10 +1154,10 @@ def _sincos_branching(x: Array) -> tuple[Array, Array]:
 
     XLA's CPU sin and cos call libm's `sincosf` element by element: in the shield's rollouts
     (`CarWorld.backup_step`, where the swerve's steering and the Euler step share one sin and
-    cos) that was 7% of a batch-1 MAMPS decision (perf, session 14), and skipping it took the
-    README loop from 70 to 57 us per call. The swerve's steering and `backup_step` use it; the
-    world's `step` keeps `_sincos`: in a batch-1 scan of the step alone the branch made it
-    slower (session 14). Under a `vmap` that batches x the cond is `_sincos`'s select again.
+    cos) that is 7% of a batch-1 MAMPS decision (perf), and skipping it brings the README
+    loop to 57 us per call against 70. The swerve's steering and `backup_step` use it; the
+    world's `step` keeps `_sincos`: in a batch-1 scan of the step alone the branch makes it
+    slower. Under a `vmap` that batches x the cond is `_sincos`'s select again.
     """
     in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
     return jax.lax.cond(in_range, _sincos_poly, _sincos, x)

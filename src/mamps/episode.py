@@ -169,9 +169,9 @@ def run_episodes(
     """Run a batch of episodes as one jit-compiled program; results as NumPy arrays.
 
     With several devices the episodes are split across them with `shard_map`, each shard
-    running its own loops. (Splitting two CPU cores into two JAX devices was measured slower
-    than one device here: 6.1 s against 4.2 s for 128 4A4O MAMPS episodes, so the command
-    keeps JAX's single CPU device.)
+    running its own loops. (Two CPU cores split into two JAX devices run slower than one
+    device: 6.1 s against 4.2 s for 128 4A4O MAMPS episodes, so the command keeps JAX's
+    single CPU device.)
     """
     run = jax.vmap(episode_fn(world, policy, shield, steps or world.episode_steps, disturb))
     devices = jax.local_devices()

@@ -143,8 +143,8 @@ def sweep_pairs(
     wide = ~covered
 
     # the windows: sorted rank r against rank r + w (w = 1 .. W) as one (W, K) pass per grid
-    # (one fused kernel each, and a program whose size does not grow with W: the unrolled
-    # shifts compiled in about 0.4 s each)
+    # (one fused kernel each, and a program whose size does not grow with W: unrolled
+    # shifts compile in about 0.4 s each)
     ahead = index[None] + jnp.arange(1, window + 1, dtype=jnp.int32)[:, None]  # (W, K)
     flags, seconds = [], []
     for g, (order, s_strip, lo_s, hi_s, gap_s) in enumerate(grids):

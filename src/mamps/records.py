@@ -4,12 +4,12 @@
 `equinox.Module` is flattened through Python callbacks; a dataclass registered with
 `jax.tree_util.register_dataclass` through JAX's C++ dataclass node (both are rebuilt
 through Python). At batch 1 that is a measurable share of a shield decision: flattening a
-`CarState` took 3.0 us as a Module and 1.2 us as a record (benchmarks/shield.py), and the
-README's loop about 4 us less per call with `CarState` and `ShieldInfo` as records (session
-13, README "Shielding any policy"). Use `record` for the types passed into a jitted call at
+`CarState` takes 3.0 us as a Module and 1.2 us as a record (benchmarks/shield.py), and the
+README's shielding loop spends about 4 us less per call with `CarState` and `ShieldInfo` as
+records (docs/benchmarks.md). Use `record` for the types passed into a jitted call at
 every step (the world's state); `equinox.Module` elsewhere (networks, loop carries,
 configurations). A type only returned, with no defaults to compute, is rebuilt fastest as a
-`typing.NamedTuple` (`tuple.__new__`, no `__init__`): `ShieldInfo` is one since session 15
+`typing.NamedTuple` (`tuple.__new__`, no `__init__`), which is why `ShieldInfo` is one
 (0.8 us to rebuild against a record's 1.7; benchmarks/call_overhead.py).
 
 A record is frozen and compares by identity (`==` on two records of arrays has no single

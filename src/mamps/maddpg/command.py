@@ -57,7 +57,7 @@ class TrainCommand:
     disturbance: float = 0.0
     """D: on every training and held-out step each car slips by up to D times the distance it
     travels (drawn by --disturbance-mode), and a shield (--shield) assumes that bound (the
-    robust MAMPS of the README). 0: the exact world."""
+    robust MAMPS of docs/robust.md). 0: the exact world."""
     trainer: TrainerFlags = dataclasses.field(default_factory=lambda: trainer_flags("default", 3))
     resume: bool = False
     """Continue the run in --out from its last checkpoint (with the same flags)."""

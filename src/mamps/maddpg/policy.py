@@ -81,7 +81,7 @@ def load_policy(n_agents: int, n_obstacles: int, shielded: bool = False) -> Poli
     """The shipped MADDPG policy for N agents and M obstacles in the default CarWorld.
 
     `shielded=False`: trained without a shield (the paper's recipe); `shielded=True`: trained
-    under the MAMPS shield (see docs/training). Returns a pure, jit-able function
+    under the MAMPS shield (see docs/training.md). Returns a pure, jit-able function
     `observations (N, obs_dim) -> actions (N, 2)`.
     """
     path = _shipped(n_agents, n_obstacles, shielded)

@@ -264,8 +264,8 @@ def train(
 ) -> TrainState:
     """Train MADDPG on `world` with `cfg`, writing the run into `out`; returns the final state.
 
-    With `max_seconds` (wall clock, this session) or `max_cpu_seconds` (CPU time of this
-    process summed over its threads, across resumed sessions), training stops early,
+    With `max_seconds` (wall clock of this call) or `max_cpu_seconds` (CPU time of the
+    process summed over its threads, added up across resumes), training stops early,
     checkpointed and resumable.
     """
     from tqdm import tqdm

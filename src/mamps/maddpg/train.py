@@ -142,8 +142,8 @@ def _collect(
     Each step goes through `shielded_step`: under a shield the world executes the shielded
     actions, and the transition stores the executed or the proposed action (`learn_from`),
     with `intervention_weight` charged for each replaced proposal. In a disturbed world
-    (D > 0) every step slips by `cfg.disturbance_mode`'s draw, from a key of its own (an
-    undisturbed run draws exactly what it did before).
+    (D > 0) every step slips by `cfg.disturbance_mode`'s draw, from a key of its own (so
+    the exploration and reset draws are those of the same run in the exact world).
     """
     random_phase = state.env_steps < cfg.warmup_steps
     shield = training_shield(world, cfg)
