@@ -136,7 +136,7 @@ def test_metrics_match_hand_counts():
     assert s["mean_iterations"] == pytest.approx(7 / 6)
     assert s["certified_fraction"] == pytest.approx(5 / 6)
     total = np.arange(12).sum()
-    assert s["mean_return"] == pytest.approx(total / 2)
+    assert s["mean_return"] == pytest.approx(total / 4)  # per agent-episode: 2 x 2
     lo, hi = s["pr_safe_ci"]
     assert lo < 0.75 < hi
     assert np.isnan(summarize(rows[:1])["mean_steps_to_goal"])  # nobody reached
@@ -435,3 +435,31 @@ def test_unshielded_episodes_without_checks_match_method_none_and_trainer_outcom
         np.asarray(result.returns).sum(axis=1), [r["return"] for r in rows], rtol=1e-5
     )
     assert not np.all(result.safe)  # the random policy does collide here
+
+
+def test_evaluate_episodes_scores_the_episodes_it_runs_and_compiles_them_once():
+    from mamps.baselines import goal_policy
+    from mamps.episode import _episodes_program
+    from mamps.evaluate import evaluate_episodes
+
+    world = CarWorld(n_agents=2, n_obstacles=1)
+    keys = episode_keys(3, 4)
+    result = evaluate_episodes(world, "goal", "mamps", episodes=4, seed=3, steps=20)
+    # by name or by object, from a seed or from its keys: the same paired episodes
+    direct = run_episodes(world, goal_policy(world), make_shield(world, "mamps"), keys, steps=20)
+    np.testing.assert_array_equal(result.episodes.steps.agents, direct.steps.agents)
+    assert result.rows == episode_rows(direct)
+    assert result.metrics == summarize(episode_rows(direct))
+    assert result.metrics["episodes"] == 4 and 0 <= result.metrics["pr_goal"] <= 1
+    # mean_return has one meaning: the mean return of an agent-episode
+    assert result.metrics["mean_return"] == pytest.approx(outcomes(direct).mean_return, rel=1e-5)
+    before = _episodes_program.cache_info()
+    again = evaluate_episodes(world, "goal", "mamps", keys=keys, steps=20)
+    after = _episodes_program.cache_info()
+    assert (after.hits, after.misses) == (before.hits + 1, before.misses)  # nothing compiled
+    assert again.metrics == result.metrics
+    for bad in ({"episodes": 0}, {"episodes": 2.5}, {"steps": 0}, {"episodes": True}):
+        with pytest.raises(ValueError, match="must be an integer >= 1"):
+            evaluate_episodes(world, "goal", "none", **bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown"):
+        evaluate_episodes(world, "goal", "bogus", episodes=1)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The robust-MAMPS experiment (README "Robust MAMPS"): every number there comes from the
-# JSON rows this script writes into docs/robust/, summarised by docs/robust/summarise.py.
+# The robust-MAMPS experiment (docs/robust.md): its three tables come from the JSON rows this
+# script writes into docs/robust/, summarised by docs/robust/summarise.py.
 # Run from the repository root: `bash docs/robust/run.sh` (about 30 min on 2 cores).
 set -euo pipefail
 out=docs/robust
@@ -41,8 +41,8 @@ for d in 0 0.01 0.02 0.05 0.1; do
     done
   done
 done
-# 3. A policy trained under the committed backup's shield in a slipping world (session 12:
-#    `mamps train --agents 4 --obstacles 4 --shield mamps --backup committed --disturbance 0.01
+# 3. A policy trained under the committed backup's shield in a slipping world
+#    (`mamps train --agents 4 --obstacles 4 --shield mamps --backup committed --disturbance 0.01
 #    --steps 120000 --seed S`, the best checkpoint kept in docs/robust/4a4o_committed_d01/)
 #    under MAMPS with that backup, D2 = D.
 #    TRAINED_D="0 0.01" (say) runs only those D, so that two processes can share the block.

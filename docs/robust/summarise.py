@@ -1,6 +1,6 @@
 """Tables and the plot of the robust-MAMPS experiment, from the rows `docs/robust/run.sh` wrote.
 
-Run: `.venv/bin/python docs/robust/summarise.py` (prints the README's three tables, writes
+Run: `.venv/bin/python docs/robust/summarise.py` (prints docs/robust.md's three tables, writes
 docs/robust/price.png).
 """
 
@@ -90,7 +90,7 @@ def price_table() -> tuple[str, dict]:
 
 TRAINED = {"trained_robust": "committed, trained under it at D = 0.01"}
 """The policies trained under the committed backup's shield (file stem: plotted label): in a
-world slipping by up to D = 0.01 (session 12)."""
+world slipping by up to D = 0.01."""
 
 
 def trained_table(series: dict, stem: str) -> str:

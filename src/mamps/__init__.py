@@ -1,8 +1,9 @@
 """mamps: provably safe multi-agent RL by multi-agent model predictive shielding, in JAX.
 
 `import mamps` loads the world and the shield only, and changes nothing in the process's
-JAX or XLA settings. The trainer, the renderer and the environment adapters (`load_policy`,
-`render`, `pettingzoo_env`, `jaxmarl_env`) load on first use.
+JAX or XLA settings. The evaluation, the trainer, the renderer and the environment adapters
+(`evaluate_episodes`, `observation_policy`, `load_policy`, `render`, `pettingzoo_env`,
+`jaxmarl_env`) load on first use.
 
 `configure_cpu()` is the one opt-in setting for small programs with loops, such as a
 batch-1 shield decision in a control loop; the `mamps` command and the benchmarks call it.
@@ -91,11 +92,15 @@ def configure_cpu(
 
 if TYPE_CHECKING:
     from mamps import render
+    from mamps.baselines import observation_policy
+    from mamps.evaluate import evaluate_episodes
     from mamps.interop.jaxmarl import jaxmarl_env
     from mamps.interop.pettingzoo import pettingzoo_env
     from mamps.maddpg.policy import load_policy
 
 _LAZY: dict[str, tuple[str, str | None]] = {
+    "evaluate_episodes": ("mamps.evaluate", "evaluate_episodes"),
+    "observation_policy": ("mamps.baselines", "observation_policy"),
     "jaxmarl_env": ("mamps.interop.jaxmarl", "jaxmarl_env"),
     "load_policy": ("mamps.maddpg.policy", "load_policy"),
     "pettingzoo_env": ("mamps.interop.pettingzoo", "pettingzoo_env"),
@@ -127,9 +132,11 @@ __all__ = [
     "ShieldInfo",
     "check_system",
     "configure_cpu",
+    "evaluate_episodes",
     "is_recoverable",
     "jaxmarl_env",
     "load_policy",
+    "observation_policy",
     "pettingzoo_env",
     "render",
 ]

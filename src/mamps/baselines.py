@@ -14,9 +14,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
-
-Policy = Callable[[CarState, Array], Array]
-"""`policy(state, key) -> actions (N, action_dim)`."""
+from mamps.episode import Actor, Policy
 
 NAN_PROBABILITY = 0.1
 """Chance per step that the `nan` policy replaces one random agent's action by NaN."""
@@ -89,7 +87,7 @@ def nan_policy(world: CarWorld) -> Policy:
     return policy
 
 
-def observation_policy(world: CarWorld, actor: Callable[[Array], Array]) -> Policy:
+def observation_policy(world: CarWorld, actor: Actor) -> Policy:
     """Adapt a decentralised learned actor `observations (N, obs_dim) -> actions` to a Policy."""
 
     def policy(state: CarState, key: Array) -> Array:

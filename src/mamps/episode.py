@@ -11,6 +11,7 @@ Below the evaluation and the trainer; it imports neither.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -26,7 +27,10 @@ from mamps.cars import CarState, CarWorld
 from mamps.disturbances import Disturb
 
 Policy = Callable[[CarState, Array], Array]
-"""`policy(state, key) -> actions (N, action_dim)`."""
+"""A policy of the library: `policy(state, key) -> actions (N, action_dim)`."""
+Actor = Callable[[Array], Array]
+"""A decentralised joint actor: `observations (N, obs_dim) -> actions (N, action_dim)`;
+`mamps.baselines.observation_policy(world, actor)` makes it a `Policy`."""
 DISTURBANCE_STREAM = 0x5117
 """`fold_in` tag of an episode key's disturbance stream (apart from its reset and policy
 keys, so that disturbing an episode changes nothing else about it)."""
@@ -168,23 +172,45 @@ def run_episodes(
 ) -> Episode:
     """Run a batch of episodes as one jit-compiled program; results as NumPy arrays.
 
+    The compiled program is kept per (world, policy, shield, steps, disturb): calling again
+    with the same objects (a policy function, not a new closure of it) compiles nothing.
     With several devices the episodes are split across them with `shard_map`, each shard
     running its own loops. (Two CPU cores split into two JAX devices run slower than one
     device: 6.1 s against 4.2 s for 128 4A4O MAMPS episodes, so the command keeps JAX's
     single CPU device.)
     """
-    run = jax.vmap(episode_fn(world, policy, shield, steps or world.episode_steps, disturb))
-    devices = jax.local_devices()
+    steps = steps or world.episode_steps
+    devices = len(jax.local_devices())
     count = keys.shape[0]
-    if len(devices) > 1 and count >= len(devices):
-        mesh = Mesh(np.asarray(devices), ("episodes",))
+    devices = devices if devices > 1 and count >= devices else 1
+    try:
+        program = _episodes_program(world, policy, shield, steps, disturb, devices)
+    except TypeError:  # an argument that cannot be a cache key: compile for this call only
+        program = _episodes_program.__wrapped__(world, policy, shield, steps, disturb, devices)
+    if devices > 1:
+        padded = -(-count // devices) * devices
+        keys = jnp.concatenate([keys, keys[: padded - count]])
+    episodes = jax.device_get(program(keys))
+    return jax.tree.map(lambda a: a[:count], episodes)
+
+
+@functools.lru_cache(maxsize=32)
+def _episodes_program(
+    world: CarWorld,
+    policy: Policy,
+    shield: Any,
+    steps: int,
+    disturb: Disturb | None,
+    devices: int,
+) -> Callable[[Array], Episode]:
+    """The jitted, vmapped episode program (split over `devices` devices when > 1)."""
+    run = jax.vmap(episode_fn(world, policy, shield, steps, disturb))
+    if devices > 1:
+        mesh = Mesh(np.asarray(jax.local_devices()[:devices]), ("episodes",))
         run = jax.shard_map(
             run, mesh=mesh, in_specs=P("episodes"), out_specs=P("episodes"), check_vma=False
         )
-        padded = -(-count // len(devices)) * len(devices)
-        keys = jnp.concatenate([keys, keys[: padded - count]])
-    episodes = jax.device_get(jax.jit(run)(keys))
-    return jax.tree.map(lambda a: a[:count], episodes)
+    return jax.jit(run)
 
 
 # --------------------------------------------------------------------------- outcomes

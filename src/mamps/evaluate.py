@@ -1,7 +1,9 @@
-"""Paired evaluation: per-episode rows and the paper's metrics from episodes.
+"""Paired evaluation: run and score episodes, per-episode rows, the paper's metrics.
 
-The episodes come from the one episode program (`mamps.episode`); every method sees the same
-start states (the same reset keys) and the same policy randomness (the same per-step keys), so
+`evaluate_episodes` is the one public way to run and score a batch of episodes: the `mamps`
+command and the experiments call it. The episodes come from the one episode program
+(`mamps.episode`); every policy and shield given the same seed sees the same start states
+(the same reset keys) and the same policy randomness (the same per-step keys), so
 differences between methods are the shield's doing. `episode_rows` turns episodes into rows
 and `summarize` rows into the paper's metrics with 95% intervals, plus the liveness metrics
 (`pr_stuck`, `mean_steps_to_goal`).
@@ -12,18 +14,78 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.cars import CarState
-from mamps.episode import Episode, outcomes
+from mamps.cars import CarState, CarWorld
+from mamps.disturbances import Disturb
+from mamps.episode import Episode, Policy, episode_keys, outcomes, run_episodes
 
 LATENCY_SAMPLES = 200
 """Number of batch-1 shield decisions timed for the latency columns."""
+
+
+class Evaluation(NamedTuple):
+    """A scored batch of paired episodes."""
+
+    metrics: dict[str, Any]  # `summarize` of the rows: probabilities with 95% intervals
+    rows: list[dict[str, Any]]  # one per episode (`episode_rows`)
+    episodes: Episode  # every step's record, NumPy arrays with a leading episode axis
+
+
+def evaluate_episodes(
+    world: CarWorld,
+    policy: Policy | str,
+    shield: Any = "mamps",
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    steps: int | None = None,
+    disturb: Disturb | None = None,
+    keys: Array | None = None,
+) -> Evaluation:
+    """Run `episodes` paired episodes of `world` under `policy` and `shield`, and score them.
+
+    Args:
+        world: the world stepped (and simulated, when `shield` is a method name).
+        policy: `policy(state, key) -> actions (N, 2)`, or a name: "maddpg",
+            "maddpg-shielded", "goal", "random", "adversarial", "nan", a checkpoint (.eqx)
+            or a training run folder (`mamps.named.make_policy`).
+        shield: a `mamps.Shield` (it may simulate another world than `world`), a method name
+            ("none", "naive", "mamps", "exact"), or None: no shield and no check.
+        episodes: number of episodes; their keys are `episode_keys(seed, episodes)`.
+        seed: the seed of the episode keys: the same seed, the same start states and policy
+            randomness for every policy and shield.
+        steps: steps per episode (default `world.episode_steps`).
+        disturb: the slips of a disturbed world (`mamps.disturbances.make_disturbance`).
+        keys: the episode keys themselves, instead of `episodes` and `seed`.
+
+    The compiled program is reused by later calls with the same world, policy, shield,
+    steps and disturbance (named policies and shields included).
+    """
+    from mamps.named import cached_policy, make_shield
+
+    if keys is None:
+        _check_count("episodes", episodes)
+        keys = episode_keys(seed, episodes)
+    if steps is not None:
+        _check_count("steps", steps)
+    if isinstance(shield, str):
+        shield = make_shield(world, shield)
+    if isinstance(policy, str):
+        policy = cached_policy(policy, world)
+    run = run_episodes(world, policy, shield, keys, steps, disturb)
+    rows = episode_rows(run)
+    return Evaluation(metrics=summarize(rows), rows=rows, episodes=run)
+
+
+def _check_count(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
 
 
 def episode_rows(episodes: Episode) -> list[dict[str, Any]]:
@@ -53,7 +115,11 @@ def episode_rows(episodes: Episode) -> list[dict[str, Any]]:
 
 
 def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The paper's metrics over agent-episodes, each probability with a 95% Wilson interval."""
+    """The paper's metrics over agent-episodes, each probability with a 95% Wilson interval.
+
+    `mean_return` is the mean undiscounted return of an agent-episode (as
+    `mamps.episode.Outcomes.mean_return` and the trainer's `eval_return`).
+    """
     if not rows:
         raise ValueError("summarize needs at least one episode row.")
     n_agents = rows[0]["n_agents"]
@@ -74,7 +140,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out["mean_steps_to_goal"] = (
         sum(r["steps_to_goal_sum"] for r in rows) / reached if reached else math.nan
     )
-    out["mean_return"] = sum(r["return"] for r in rows) / len(rows)
+    out["mean_return"] = sum(r["return"] for r in rows) / trials  # per agent-episode
     out["backup_fraction"] = sum(r["backup_steps"] for r in rows) / agent_steps
     out["mean_iterations"] = sum(r["iterations"] for r in rows) / steps
     out["certified_fraction"] = sum(r["certified_steps"] for r in rows) / steps

@@ -18,9 +18,9 @@ import tyro
 
 from mamps.cars import BackupName, CarState, CarWorld
 from mamps.disturbances import DisturbanceMode, make_disturbance
-from mamps.episode import Episode, episode_keys, run_episodes
-from mamps.evaluate import LATENCY_SAMPLES, decision_latency, episode_rows, summarize
-from mamps.named import SETTINGS, make_policy, make_shield
+from mamps.episode import Episode, episode_keys
+from mamps.evaluate import LATENCY_SAMPLES, decision_latency, evaluate_episodes
+from mamps.named import SETTINGS, cached_policy, make_shield
 from mamps.options import WORLD_FLAGS, WorldFlags, build_world, flag_message
 from mamps.outputs import output_files, output_folder
 from mamps.shield import METHODS
@@ -157,15 +157,13 @@ def evaluate_setting(
     except ValueError as err:
         flags = {"disturbance_mode": "--disturbance-mode"}
         raise ValueError(flag_message(str(err), flags)) from None
-    policy = make_policy(policy_name, world)
+    policy = cached_policy(policy_name, world)
     keys = episode_keys(seed, episodes)
     summary: list[dict[str, Any]] = []
     per_episode: list[dict[str, Any]] = []
     runs: dict[str, Episode] = {}
     for method, shield in shields.items():
-        run = run_episodes(world, policy, shield, keys, disturb=disturb)
-        rows = episode_rows(run)
-        stats = summarize(rows)
+        stats, rows, run = evaluate_episodes(world, policy, shield, keys=keys, disturb=disturb)
         lat = _latency(world, policy, shield, run) if latency else (float("nan"),) * 2
         head = {
             "agents": world.n_agents,

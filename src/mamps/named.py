@@ -6,11 +6,13 @@ commands.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
-from mamps.baselines import SCRIPTED, Policy, observation_policy
+from mamps.baselines import SCRIPTED, observation_policy
 from mamps.cars import CarWorld
+from mamps.episode import Policy
 from mamps.shield import Shield
 
 SETTINGS: tuple[tuple[int, int], ...] = ((3, 3), (3, 4), (4, 3), (4, 4))
@@ -66,6 +68,22 @@ def make_policy(name: str, world: CarWorld) -> Policy:
         ckpt.check_world(shipped, ckpt.read_header(shipped)[0], world)
         return observation_policy(world, policy)
     return SCRIPTED[name](world)
+
+
+def cached_policy(name: str, world: CarWorld) -> Policy:
+    """`make_policy(name, world)`, the same function for the same named policy and world.
+
+    A named policy (scripted or shipped) is built once per world, so that the episode
+    program compiled for it is reused; a checkpoint or run folder is read afresh each time.
+    """
+    if name in POLICIES:
+        return _named_policy(name, world)
+    return make_policy(name, world)
+
+
+@functools.lru_cache(maxsize=64)
+def _named_policy(name: str, world: CarWorld) -> Policy:
+    return make_policy(name, world)
 
 
 def make_shield(world: CarWorld, method: str, horizon: int | None = None) -> Any:

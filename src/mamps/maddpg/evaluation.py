@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
@@ -12,11 +11,9 @@ from jax import Array
 from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
-from mamps.episode import Outcomes, episode_fn, outcomes
+from mamps.episode import Actor, Outcomes, episode_fn, outcomes
 from mamps.maddpg.train import EVAL_STREAM
 
-Policy = Callable[[Array], Array]
-"""A joint policy: observations (N, obs_dim) -> actions (N, 2)."""
 EvalResult = Outcomes
 """Per-agent-episode outcomes of a batch of evaluation episodes (`mamps.episode.Outcomes`)."""
 
@@ -27,7 +24,7 @@ def eval_keys(seed: int, episodes: int) -> Array:
 
 
 def rollout_outcomes(
-    world: CarWorld, policy: Policy, key: Array, shield: Any = None, disturb: Disturb | None = None
+    world: CarWorld, policy: Actor, key: Array, shield: Any = None, disturb: Disturb | None = None
 ) -> Outcomes:
     """One episode of `episode_steps` steps (unbatched), under `shield` (None: no shield).
 
@@ -41,7 +38,7 @@ def rollout_outcomes(
 
 
 def evaluate_policy(
-    world: CarWorld, policy: Policy, keys: Array, shield: Any = None, disturb: Disturb | None = None
+    world: CarWorld, policy: Actor, keys: Array, shield: Any = None, disturb: Disturb | None = None
 ) -> Outcomes:
     """Outcomes of one episode per key, all episodes vmapped in one compiled program."""
     return eqx.filter_jit(jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield, disturb)))(

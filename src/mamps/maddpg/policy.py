@@ -10,8 +10,8 @@ import equinox as eqx
 import jax
 
 from mamps.cars import CarWorld
+from mamps.episode import Actor
 from mamps.maddpg import checkpoint as ckpt
-from mamps.maddpg.evaluation import Policy
 from mamps.maddpg.networks import act, init_actors
 
 POLICY_FILE = "policy.eqx"
@@ -22,7 +22,7 @@ def setting_name(n_agents: int, n_obstacles: int) -> str:
     return f"{n_agents}a{n_obstacles}o"
 
 
-def policy_from_actors(actors: eqx.nn.MLP, world: CarWorld) -> Policy:
+def policy_from_actors(actors: eqx.nn.MLP, world: CarWorld) -> Actor:
     """The deterministic joint policy of stacked actors: (N, obs_dim) -> (N, 2), jit-able."""
     return functools.partial(act, actors, world)
 
@@ -42,7 +42,7 @@ def save_policy(path: Path, actors: eqx.nn.MLP, header: ckpt.Header) -> Path:
     )
 
 
-def load_policy_file(path: Path, world: CarWorld | None = None) -> Policy:
+def load_policy_file(path: Path, world: CarWorld | None = None) -> Actor:
     """The policy in a `policy` or `train` checkpoint; if `world` is given it must match."""
     header, data = ckpt.read_header(Path(path))
     file_world, cfg = header.world_config(), header.train_config()
@@ -77,7 +77,7 @@ def shipped_world(n_agents: int, n_obstacles: int, shielded: bool = False) -> Ca
     return ckpt.read_header(path)[0].world_config()
 
 
-def load_policy(n_agents: int, n_obstacles: int, shielded: bool = False) -> Policy:
+def load_policy(n_agents: int, n_obstacles: int, shielded: bool = False) -> Actor:
     """The shipped MADDPG policy for N agents and M obstacles in the default CarWorld.
 
     `shielded=False`: trained without a shield (the paper's recipe); `shielded=True`: trained
