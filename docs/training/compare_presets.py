@@ -1,7 +1,7 @@
 """Figure: the `default` and `paper` presets on 3A3O, against env steps and CPU time.
 
-Run from the repository root after both runs exist:
-`.venv/bin/python docs/training/compare_presets.py runs/3a3o runs/3a3o_paper`.
+Run from the repository root with two run folders, e.g. the stored ones:
+`.venv/bin/python docs/training/compare_presets.py docs/training/3a3o docs/training/3a3o_paper`.
 """
 
 from __future__ import annotations

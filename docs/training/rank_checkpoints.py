@@ -3,7 +3,7 @@
 Run from the repository root:
 `.venv/bin/python docs/training/rank_checkpoints.py runs/a/best_policy.eqx runs/a/policy.eqx ...`
 
-The rule that picks which shield-trained file ships (docs/training/README.md): 500 episodes
+The rule that picks which shield-trained file ships (docs/training.md): 500 episodes
 from `eval_keys(2026, 500)` (a stream neither training nor `mamps reproduce` draws from),
 under MAMPS with each checkpoint's own world (its backup), Pr(goal) with its 95% Wilson
 interval, Pr(stuck), Pr(safe) and the intervention rate; then the same episodes unshielded.

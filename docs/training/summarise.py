@@ -1,9 +1,9 @@
 """Evaluate the shipped policies on 500 held-out episodes and collect the training costs.
 
 Run from the repository root: `.venv/bin/python docs/training/summarise.py`. Writes
-docs/training/results.json, which docs/training/README.md quotes: the paper-recipe policies
-without a shield, and the shield-trained ones under the MAMPS shield they were trained with
-(their checkpoint's backup) and without a shield.
+docs/training/results.json (docs/training.md quotes its paper-recipe rows): the paper-recipe
+policies without a shield, and the shield-trained ones under the MAMPS shield they were
+trained with (their checkpoint's backup) and without a shield.
 """
 
 from __future__ import annotations
