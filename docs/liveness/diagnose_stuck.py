@@ -9,7 +9,8 @@ state: the nearest other car or obstacle, by its gap (centre distance minus the 
 and its bearing from the car's heading; whether that car is stuck too (two cars holding each
 other); the goal's bearing; and the approach (the last step at which the car moved, its top
 speed over the 40 steps before it). `--swerve` runs the same policies with other swerve
-braking parameters. Prints one markdown row per setting, with its Pr(goal).
+braking parameters. Prints one markdown row per setting, with its Pr(goal) (docs/backups.md,
+"What stays stuck").
 """
 
 from __future__ import annotations
