@@ -342,14 +342,14 @@ def rollout_work(world: CarWorld, states: CarState, proposed: jax.Array) -> str:
     """What a decision simulates on `states`: checks per decision, and the backup steps of
     the first check's rollout (every agent learned, from the proposed step's next state)
     with the early decision and without it (where the work of the decision goes)."""
-    from mamps.shield import _backup_rollout
+    from mamps.shield import backup_rollout
     from mamps.system import step_checks
 
     def first_check(state: CarState, p: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         nxt = world.step(state, p)
         ok, ok_stable = step_checks(world, state, nxt)
         early, full = (
-            _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=e).t
+            backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=e).t
             for e in (True, False)
         )
         return Shield(world, "mamps")(state, p)[1].iterations, early, full

@@ -22,7 +22,7 @@ import pytest
 from mamps import CarState, CarWorld, Shield, check_system
 from mamps.cars import F32, _sincos
 from mamps.geometry import pairwise
-from mamps.shield import _backup_rollout
+from mamps.shield import backup_rollout
 from mamps.system import step_checks
 from memories import steering_memory
 
@@ -186,8 +186,8 @@ def test_the_early_decision_ends_rollouts_sooner_on_the_readme_loop() -> None:
     def length(state: CarState, prop: jax.Array) -> jax.Array:
         nxt = world.step(state, prop)
         ok, ok_stable = step_checks(world, state, nxt)
-        fast = _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon)
-        full = _backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=False)
+        fast = backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon)
+        full = backup_rollout(world, nxt, ok, ok_stable, world.recovery_horizon, early=False)
         assert_eq = jnp.all(fast.recoverable == full.recoverable)
         return jnp.stack([fast.t, full.t, assert_eq.astype(jnp.int32)])
 
@@ -358,9 +358,7 @@ def test_early_decision_at_its_edge_is_sound_and_decides_as_the_full_rollout(bac
     @jax.vmap
     def full(state: CarState) -> jax.Array:
         safe0 = world.safe(state)
-        end = _backup_rollout(
-            world, state, safe0, safe0 & world.stable(state), horizon, early=False
-        )
+        end = backup_rollout(world, state, safe0, safe0 & world.stable(state), horizon, early=False)
         return end.recoverable[0]
 
     assert np.asarray(full(states))[said].all()

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 import reference_shield as ref
 from mamps import CarState, CarWorld, scenarios, shield
 from mamps.cars import BACKUP_POLICIES
+from mamps.checker import check_system
 from mamps.shield import Shield, is_recoverable
 from memories import steering_memory
 
@@ -915,7 +916,7 @@ def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     at_rest = eqx.tree_at(lambda s: s.agents, moving, moving.agents.at[..., 2].set(0.0))
     assert jax.vmap(world.stable)(at_rest).all()
     states = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), moving, at_rest)
-    assert shield.check_system(world, states) == {"states": 512, "agent_states": 2048}
+    assert check_system(world, states) == {"states": 512, "agent_states": 2048}
     steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
     if backup != "brake":
         assert world.recovery_horizon == 242  # check_system's default horizon
@@ -923,13 +924,13 @@ def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     else:
         assert not steering.any()
     resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
-    assert shield.check_system(world, resets)["states"] == 32
+    assert check_system(world, resets)["states"] == 32
 
 
 def test_check_system_passes_the_line() -> None:
     line = Line()
     starts = jnp.asarray([[[-1.5, v], [0.0, -v], [1.5, 0.5 * v]] for v in (0.0, 1.0, 2.0, -2.0)])
-    assert shield.check_system(line, starts)["agent_states"] == 12
+    assert check_system(line, starts)["agent_states"] == 12
 
 
 class ShortHorizon(CarWorld):
@@ -962,21 +963,21 @@ class WrongShape(Line):
 def test_check_system_names_each_broken_assumption() -> None:
     world = ShortHorizon(n_agents=3, n_obstacles=2, backup_policy="brake")
     with pytest.raises(ValueError, match=r"neither unsafe nor stable after 60 backup states"):
-        shield.check_system(world, moving_car_states(world, 4, 64))
-    shield.check_system(world, moving_car_states(world, 4, 64), horizon=121)  # long enough
+        check_system(world, moving_car_states(world, 4, 64))
+    check_system(world, moving_car_states(world, 4, 64), horizon=121)  # long enough
     overlap = jnp.asarray([[[0.0, 0.0], [0.5, 0.0], [3.0, 0.0]]])  # carts 0 and 1 too close
     with pytest.raises(ValueError, match=r"stable but not safe: 2 of 3 agent-states"):
-        shield.check_system(StableAnywhere(), overlap)
+        check_system(StableAnywhere(), overlap)
     closing = jnp.asarray([[[0.0, 1.0], [1.02, -1.0], [3.0, 0.0]]])
     with pytest.raises(ValueError, match="safe_step true but the next state unsafe"):
-        shield.check_system(StepAlwaysSafe(), closing)
+        check_system(StepAlwaysSafe(), closing)
     apart = jnp.asarray([[[-3.0, 0.0], [0.0, 0.0], [3.0, 0.0]], [[-3.0, 1.0], [0.0, 1], [3.0, 1]]])
     with pytest.raises(ValueError, match="all stable, but not after") as err:
-        shield.check_system(NeverStops(), apart)
+        check_system(NeverStops(), apart)
     assert "neither unsafe nor stable" in str(err.value)  # both named, with counts
     with pytest.raises(ValueError, match=r"backup returned float32\[3\]; it must be a float"):
-        shield.check_system(WrongShape(), apart)
+        check_system(WrongShape(), apart)
     with pytest.raises(ValueError, match="Line.safe failed on the first of the given states"):
-        shield.check_system(Line(), jnp.zeros(3))  # three scalars, not a batch of states
+        check_system(Line(), jnp.zeros(3))  # three scalars, not a batch of states
     with pytest.raises(ValueError, match="leading axis"):
-        shield.check_system(Line(), {"a": jnp.zeros((2, 3, 2)), "b": jnp.zeros((3, 3, 2))})
+        check_system(Line(), {"a": jnp.zeros((2, 3, 2)), "b": jnp.zeros((3, 3, 2))})

@@ -16,7 +16,8 @@ import os
 from typing import TYPE_CHECKING, Any
 
 from mamps.cars import CarState, CarWorld
-from mamps.shield import Shield, ShieldInfo, check_system, is_recoverable
+from mamps.checker import check_system
+from mamps.shield import Shield, ShieldInfo, is_recoverable
 from mamps.system import MultiAgentSystem
 
 SMALL_LOOP_BYTES = 65536

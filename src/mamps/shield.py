@@ -20,7 +20,7 @@ Departures from the paper where it is silent (see docs/shield.md):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -28,7 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from mamps.system import MultiAgentSystem, State, backup_step, recovers_within, step_checks
+from mamps.system import (
+    MultiAgentSystem,
+    State,
+    backup_step,
+    has_early_decision,
+    recovers_within,
+    recovery_check,
+    step_checks,
+)
 
 METHODS: tuple[str, ...] = ("none", "naive", "mamps", "exact")
 """Shield methods by name (see `Shield`)."""
@@ -87,10 +95,10 @@ def _rollout(
     neither can change later), so the result equals the full-length check over
     x_0 .. x_{horizon-1}.
     """
-    return _backup_rollout(system, state, safe0, stable0, horizon).recoverable
+    return backup_rollout(system, state, safe0, stable0, horizon).recoverable
 
 
-def _backup_rollout(
+def backup_rollout(
     system: MultiAgentSystem,
     state: State,
     safe0: Array,
@@ -141,7 +149,7 @@ def _backup_rollout(
         recoverable=safe0 & jnp.asarray(stable0, bool),
         t=jnp.asarray(0, jnp.int32),
     )
-    if not early or getattr(system, "recovers_within", None) is None:
+    if not early or not has_early_decision(system):
         return jax.lax.while_loop(cond, body, start)
     return jax.lax.while_loop(cond, stride, start)
 
@@ -153,12 +161,12 @@ def is_recoverable(system: MultiAgentSystem, state: State, horizon: int | None =
     (T = `horizon`, default `system.recovery_horizon`), it reaches its stable set while safe
     at x_0 and on every step so far (`system.safe_step`, swept when the system says so).
     """
-    horizon = _horizon(system, horizon)
+    horizon = resolve_horizon(system, horizon)
     safe0 = system.safe(state)
     return _rollout(system, state, safe0, safe0 & system.stable(state), horizon)
 
 
-def _check(
+def check_configuration(
     system: MultiAgentSystem,
     state: State,
     proposed: Array,
@@ -195,7 +203,7 @@ def _check(
     return eta & (finite | ~use_learned)
 
 
-def _checker(
+def configuration_check(
     system: MultiAgentSystem,
     state: State,
     proposed: Array,
@@ -203,26 +211,23 @@ def _checker(
     finite: Array,
     horizon: int,
 ) -> Callable[[Array], Array]:
-    """`b -> _check(..., b, ...)`, through the system's `recovery_check` where it has one.
+    """`b -> check_configuration(..., b, ...)`, by the system's `recovery_check` where it has one.
 
     The system's check is used where it reports itself complete for this state; elsewhere,
     and for systems without one, the generic rollout runs (skipped, not merely discarded,
-    where the fast check is complete: see `_check`'s `run`).
+    where the fast check is complete: see `check_configuration`'s `run`).
     """
 
     def generic(use_learned: Array) -> Array:
-        return _check(system, state, proposed, backup, finite, use_learned, horizon)
+        return check_configuration(system, state, proposed, backup, finite, use_learned, horizon)
 
-    fast = getattr(system, "recovery_check", None)
-    made = None
-    if fast is not None:
-        made = fast(state, jnp.where(finite[:, None], proposed, backup), horizon)
+    made = recovery_check(system, state, jnp.where(finite[:, None], proposed, backup), horizon)
     if made is None:
         return generic
     check, complete = made
 
     def checked(use_learned: Array) -> Array:
-        fallback = _check(
+        fallback = check_configuration(
             system, state, proposed, backup, finite, use_learned, horizon, run=~complete
         )
         eta = jnp.where(complete, check(use_learned) & (finite | ~use_learned), fallback)
@@ -244,7 +249,7 @@ def _prepare(
     backup = jnp.asarray(system.backup(state))
     proposed = jnp.asarray(proposed, backup.dtype)
     finite = jnp.all(jnp.isfinite(proposed), axis=-1)
-    return proposed, backup, finite, _horizon(system, horizon)
+    return proposed, backup, finite, resolve_horizon(system, horizon)
 
 
 def _finish(proposed: Array, backup: Array, search: _Search) -> tuple[Array, ShieldInfo]:
@@ -270,7 +275,7 @@ def _search(
     loop ends after at most N + 1 checks.
     """
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
-    check = _checker(system, state, proposed, backup, finite, horizon)
+    check = configuration_check(system, state, proposed, backup, finite, horizon)
     n = system.n_agents
 
     def cond(s: _Search) -> Array:
@@ -341,7 +346,7 @@ def none(
     """No shield: the proposed actions unchanged; `info` reports what one check would say."""
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
     use_learned = jnp.ones(system.n_agents, bool)
-    eta = _checker(system, state, proposed, backup, finite, horizon)(use_learned)
+    eta = configuration_check(system, state, proposed, backup, finite, horizon)(use_learned)
     return proposed, ShieldInfo(
         use_learned=use_learned,
         recoverable=eta,
@@ -356,7 +361,7 @@ def exact_configurations(n_agents: int) -> np.ndarray:
     Larger ||b||_1 first; ties broken lexicographically with agent 0 most significant and
     learned before backup (so lower-indexed agents keep their learned action first).
     """
-    _check_exact(n_agents)
+    _refuse_exact(n_agents)
     codes = np.arange(2**n_agents)
     bits = (codes[:, None] >> np.arange(n_agents - 1, -1, -1)[None]) & 1  # agent 0 = MSB
     order = np.lexsort((-codes, -bits.sum(axis=1)))
@@ -374,7 +379,7 @@ def exact(
     """
     configs = jnp.asarray(exact_configurations(system.n_agents))
     proposed, backup, finite, horizon = _prepare(system, state, proposed, horizon)
-    etas = jax.vmap(_checker(system, state, proposed, backup, finite, horizon))(configs)
+    etas = jax.vmap(configuration_check(system, state, proposed, backup, finite, horizon))(configs)
     ok = jnp.all(etas, axis=1)
     best = jnp.argmax(ok)  # the first certified configuration; the last one is all-backup
     certified = ok[best]
@@ -425,10 +430,10 @@ class Shield(eqx.Module):
         if method not in METHODS:
             raise ValueError(f"method={method!r} is unknown; choose one of {', '.join(METHODS)}.")
         if method == "exact":
-            _check_exact(system.n_agents)
+            _refuse_exact(system.n_agents)
         self.system = system
         self.method = method
-        self.horizon = _horizon(system, horizon)
+        self.horizon = resolve_horizon(system, horizon)
 
     def __call__(self, state: State, proposed: Array) -> tuple[Array, ShieldInfo]:
         """The shielded actions (N, action_dim) for `proposed` at `state`, and why."""
@@ -444,7 +449,8 @@ class Shield(eqx.Module):
         return self(state, proposed)[0]
 
 
-def _horizon(system: MultiAgentSystem, horizon: int | None) -> int:
+def resolve_horizon(system: MultiAgentSystem, horizon: int | None) -> int:
+    """The rollout length to use: `horizon`, or the system's `recovery_horizon` for None."""
     if horizon is None:
         horizon = system.recovery_horizon
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
@@ -455,151 +461,9 @@ def _horizon(system: MultiAgentSystem, horizon: int | None) -> int:
     return int(horizon)
 
 
-def _check_exact(n_agents: int) -> None:
+def _refuse_exact(n_agents: int) -> None:
     if n_agents > EXACT_MAX_AGENTS:
         raise ValueError(
             f"method='exact' checks all 2^N configurations and supports N <= "
             f"{EXACT_MAX_AGENTS}; this system has N={n_agents}. Use method='mamps'."
         )
-
-
-# --------------------------------------------------------------------------- checking a system
-
-
-def check_system(
-    system: MultiAgentSystem, states: State, horizon: int | None = None
-) -> dict[str, int]:
-    """Test the assumptions of Theorem 1 on a batch of sample `states` of `system`.
-
-    The shield's guarantee rests on properties of the system that it cannot see by itself;
-    this function checks them where it can, on the given states (a pytree of states with one
-    leading batch axis, for example `jax.vmap(world.reset)(keys)` plus states in motion):
-
-    - the shapes: `safe`, `stable`, `safe_step` return bool[N], `backup` returns finite
-      (N, action_dim) actions, `step` returns a state of the same structure;
-    - the stable set lies in the safe set: `stable(x) <= safe(x)`;
-    - a safe step ends safe: `safe_step(x, x') <= safe(x')` on the backup's step;
-    - `step_checks`, if defined, equals `(safe_step, safe_step & stable(next))`;
-    - `backup_step`, if defined, equals `step(x, backup(x))` leaf for leaf, bit for bit;
-    - `recovers_within`, if defined, changes no decision of the backup rollout from x;
-    - `recovery_check`, if defined, decides as the generic rollout where it says it is
-      complete (checked for the all-backup configuration and for the one that keeps the
-      backup's own actions as first actions);
-    - the backup keeps a stable system stable: all stable at x, all stable after its step;
-    - the horizon is long enough: from every state, under the backup, every agent either
-      becomes unsafe or reaches its stable set within `horizon` states (default
-      `system.recovery_horizon`), as Algorithm 2 asks.
-
-    Returns the number of states and agent-states checked; raises ValueError naming every
-    violated property with how often it failed and the first (state, agent) where it did.
-    Passing is evidence, not proof: it covers the states given.
-    """
-    horizon = _horizon(system, horizon)
-    n, dims = system.n_agents, system.action_dim
-    leaves = jax.tree.leaves(states)
-    sizes = {int(np.shape(leaf)[0]) if np.ndim(leaf) else -1 for leaf in leaves}
-    if not leaves or len(sizes) != 1 or -1 in sizes:
-        raise ValueError(
-            "states must be a batch of states: a pytree whose leaves all share one leading "
-            f"axis (got leading sizes {sorted(sizes)}; -1: a scalar leaf)."
-        )
-    count = sizes.pop()
-    first = jax.tree.map(lambda a: a[0], states)
-
-    def shape_of(name: str, fn: Callable[[State], Any]) -> Any:
-        try:
-            return jax.eval_shape(fn, first)
-        except Exception as e:  # a state of the wrong kind, or a broken method
-            raise ValueError(
-                f"{type(system).__name__}.{name} failed on the first of the given states "
-                f"({type(e).__name__}: {e}); states must be a batch (one leading axis) of "
-                "this system's states."
-            ) from e
-
-    wrong = []
-    for name, fn, want in (
-        ("safe", system.safe, f"bool[{n}]"),
-        ("stable", system.stable, f"bool[{n}]"),
-        ("backup", system.backup, f"a float ({n}, {dims}) array"),
-    ):
-        out = shape_of(name, fn)
-        shape, kinds = ((n, dims), "fiu") if name == "backup" else ((n,), "b")
-        if getattr(out, "shape", None) != shape or out.dtype.kind not in kinds:
-            got = f"{out.dtype}{list(out.shape)}" if hasattr(out, "shape") else type(out).__name__
-            wrong.append(f"{name} returned {got}; it must be {want}")
-    if not wrong:
-        next_s = shape_of("step", lambda x: system.step(x, system.backup(x)))
-        structure: Any = jax.tree.structure(next_s)  # (PyTreeDef's == is untyped)
-        same = structure == jax.tree.structure(first) and all(
-            a.shape == np.shape(b)
-            for a, b in zip(jax.tree.leaves(next_s), jax.tree.leaves(first), strict=True)
-        )
-        if not same:
-            wrong.append("step returned a state of another structure or shape than its input")
-    if not wrong:
-        step_s = shape_of(
-            "safe_step", lambda x: system.safe_step(x, system.step(x, system.backup(x)))
-        )
-        if step_s.shape != (n,) or step_s.dtype.kind != "b":
-            wrong.append(
-                f"safe_step returned {step_s.dtype}{list(step_s.shape)}; it must be bool[{n}]"
-            )
-    if wrong:
-        raise ValueError(
-            f"{type(system).__name__} does not follow the protocol: " + "; ".join(wrong) + "."
-        )
-
-    def one(x: State) -> dict[str, Array]:
-        safe, stable = system.safe(x), system.stable(x)
-        actions = system.backup(x)
-        nxt = system.step(x, actions)
-        ok = system.safe_step(x, nxt)
-        fused_ok, fused_stable = step_checks(system, x, nxt)
-        end = _backup_rollout(system, x, safe, safe & stable, horizon, early=False)
-        sooner = _backup_rollout(system, x, safe, safe & stable, horizon)
-        fused = backup_step(system, x)
-        fused_differs = jnp.zeros(n, bool)
-        for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(nxt), strict=True):
-            per_agent = jnp.shape(a)[:1] == (n,)
-            differs = (a != b) & ~(jnp.isnan(a) & jnp.isnan(b)) if a.dtype.kind == "f" else a != b
-            differs = jnp.any(differs.reshape(n, -1), axis=1) if per_agent else jnp.any(differs)
-            fused_differs = fused_differs | differs
-        all_stable = jnp.all(stable)
-        finite = jnp.all(jnp.isfinite(actions), axis=-1)
-        generic = _check(system, x, actions, actions, finite, jnp.ones(n, bool), horizon)
-        fast = _checker(system, x, actions, actions, finite, horizon)
-        configs = jnp.stack([jnp.ones(n, bool), jnp.zeros(n, bool)])
-        return {
-            "stable but not safe": stable & ~safe,
-            "safe_step true but the next state unsafe": ok & ~system.safe(nxt),
-            "step_checks differs from (safe_step, safe_step & stable(next))": (fused_ok != ok)
-            | (fused_stable != (ok & system.stable(nxt))),
-            "non-finite backup action": ~finite,
-            "backup_step differs from step(state, backup(state))": fused_differs,
-            "the rollout with recovers_within decides otherwise than without": sooner.recoverable
-            != end.recoverable,
-            "recovery_check differs from the generic rollout": jnp.any(
-                jax.vmap(fast)(configs) != generic[None], axis=0
-            ),
-            "all stable, but not after the backup's step": jnp.broadcast_to(
-                all_stable & ~jnp.all(system.stable(nxt)), (n,)
-            ),
-            f"neither unsafe nor stable after {horizon} backup states (horizon too short, "
-            "or the backup does not reach the stable set)": end.safe & ~end.recoverable,
-        }
-
-    failed = jax.device_get(jax.jit(jax.vmap(one))(states))
-    problems = []
-    for name, bad in failed.items():
-        bad = np.asarray(bad, bool)
-        if bad.any():
-            k, i = np.argwhere(bad)[0]
-            problems.append(
-                f"{name}: {int(bad.sum())} of {bad.size} agent-states (first: state {k}, agent {i})"
-            )
-    if problems:
-        raise ValueError(
-            f"{type(system).__name__} fails the shield's assumptions on the given states:\n- "
-            + "\n- ".join(problems)
-        )
-    return {"states": count, "agent_states": count * n}

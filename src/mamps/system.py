@@ -7,6 +7,7 @@ here knows about cars.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from jax import Array
@@ -21,6 +22,10 @@ class MultiAgentSystem(Protocol):
 
     Every method is pure and traceable by JAX (jit, vmap, scan). Per-agent arrays have the
     agent axis first.
+
+    The optional methods below are found by name; the functions at the end of this module
+    (`step_checks`, `backup_step`, `recovers_within`, `recovery_check`) are their one
+    lookup, each with the plain protocol's computation as its default.
 
     Optional: a system may also define `step_checks(state, next_state) -> (ok, ok_stable)`
     returning exactly `(safe_step(state, next_state), safe_step(...) & stable(next_state))`,
@@ -114,6 +119,26 @@ def backup_step(system: MultiAgentSystem, state: State) -> State:
     if fused is not None:
         return fused(state)
     return system.step(state, system.backup(state))
+
+
+def has_early_decision(system: MultiAgentSystem) -> bool:
+    """Whether the system defines the optional early decision `recovers_within`."""
+    return getattr(system, "recovers_within", None) is not None
+
+
+def recovery_check(
+    system: MultiAgentSystem, state: State, first_actions: Array, horizon: int
+) -> tuple[Callable[[Array], Array], Array] | None:
+    """The system's own `recovery_check(state, first_actions, horizon)`, or None.
+
+    None where the system defines no such method, or where its method returns None: the
+    shield then runs its generic rollout for every configuration.
+    """
+    fast = getattr(system, "recovery_check", None)
+    if fast is None:
+        return None
+    made: tuple[Callable[[Array], Array], Array] | None = fast(state, first_actions, horizon)
+    return made
 
 
 def recovers_within(system: MultiAgentSystem, state: State, steps: Array) -> Array | None:
