@@ -24,8 +24,8 @@ from mamps.experiments import (
     reproduce_command,
     write_csv,
 )
-from mamps.named import make_shield
 from mamps.outputs import OutputExistsError
+from mamps.shield import make_shield
 
 
 def _episodes(

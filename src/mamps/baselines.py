@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -87,14 +88,25 @@ def nan_policy(world: CarWorld) -> Policy:
     return policy
 
 
+class ObservationPolicy(eqx.Module):
+    """A `Policy` that acts on the world's observations: `actor(world.observe(state))`.
+
+    A Module, so that an actor holding arrays (a network's weights) is traced by the episode
+    program rather than baked into it: new weights reuse the compiled program.
+    """
+
+    world: CarWorld = eqx.field(static=True)
+    actor: Actor  # observations (N, obs_dim) -> actions (N, 2)
+
+    def __call__(self, state: CarState, key: Array) -> Array:
+        """The actor's actions on this state's observations (the key is unused)."""
+        del key
+        return self.actor(self.world.observe(state))
+
+
 def observation_policy(world: CarWorld, actor: Actor) -> Policy:
     """Adapt a decentralised learned actor `observations (N, obs_dim) -> actions` to a Policy."""
-
-    def policy(state: CarState, key: Array) -> Array:
-        del key
-        return actor(world.observe(state))
-
-    return policy
+    return ObservationPolicy(world, actor)
 
 
 SCRIPTED: dict[str, Callable[[CarWorld], Policy]] = {

@@ -172,8 +172,10 @@ def run_episodes(
 ) -> Episode:
     """Run a batch of episodes as one jit-compiled program; results as NumPy arrays.
 
-    The compiled program is kept per (world, policy, shield, steps, disturb): calling again
-    with the same objects (a policy function, not a new closure of it) compiles nothing.
+    The compiled program is kept per (world, shield, steps, disturb) and policy: calling
+    again with the same policy function (not a new closure of it) compiles nothing, and a
+    policy that is an equinox Module (`mamps.baselines.observation_policy` of a network) is
+    traced, so new weights reuse the program too.
     With several devices the episodes are split across them with `shard_map`, each shard
     running its own loops. (Two CPU cores split into two JAX devices run slower than one
     device: 6.1 s against 4.2 s for 128 4A4O MAMPS episodes, so the command keeps JAX's
@@ -184,33 +186,41 @@ def run_episodes(
     count = keys.shape[0]
     devices = devices if devices > 1 and count >= devices else 1
     try:
-        program = _episodes_program(world, policy, shield, steps, disturb, devices)
+        program = _episodes_program(world, shield, steps, disturb, devices)
     except TypeError:  # an argument that cannot be a cache key: compile for this call only
-        program = _episodes_program.__wrapped__(world, policy, shield, steps, disturb, devices)
+        program = _episodes_program.__wrapped__(world, shield, steps, disturb, devices)
     if devices > 1:
         padded = -(-count // devices) * devices
         keys = jnp.concatenate([keys, keys[: padded - count]])
-    episodes = jax.device_get(program(keys))
+    episodes = jax.device_get(program(policy, keys))
     return jax.tree.map(lambda a: a[:count], episodes)
 
 
 @functools.lru_cache(maxsize=32)
 def _episodes_program(
     world: CarWorld,
-    policy: Policy,
     shield: Any,
     steps: int,
     disturb: Disturb | None,
     devices: int,
-) -> Callable[[Array], Episode]:
-    """The jitted, vmapped episode program (split over `devices` devices when > 1)."""
-    run = jax.vmap(episode_fn(world, policy, shield, steps, disturb))
-    if devices > 1:
+) -> Callable[[Policy, Array], Episode]:
+    """`(policy, keys) -> episodes`, jitted and vmapped over the keys.
+
+    The policy's arrays are traced, the rest of it is static; with `devices` > 1 the
+    episodes are split over that many devices.
+    """
+
+    def run(policy: Policy, keys: Array) -> Episode:
+        batch = jax.vmap(episode_fn(world, policy, shield, steps, disturb))
+        if devices == 1:
+            return batch(keys)
         mesh = Mesh(np.asarray(jax.local_devices()[:devices]), ("episodes",))
-        run = jax.shard_map(
-            run, mesh=mesh, in_specs=P("episodes"), out_specs=P("episodes"), check_vma=False
+        sharded = jax.shard_map(
+            batch, mesh=mesh, in_specs=P("episodes"), out_specs=P("episodes"), check_vma=False
         )
-    return jax.jit(run)
+        return sharded(keys)
+
+    return eqx.filter_jit(run)
 
 
 # --------------------------------------------------------------------------- outcomes

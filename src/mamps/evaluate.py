@@ -67,7 +67,8 @@ def evaluate_episodes(
     The compiled program is reused by later calls with the same world, policy, shield,
     steps and disturbance (named policies and shields included).
     """
-    from mamps.named import cached_policy, make_shield
+    from mamps.named import cached_policy
+    from mamps.shield import make_shield
 
     if keys is None:
         _check_count("episodes", episodes)

@@ -20,10 +20,10 @@ from mamps.cars import BackupName, CarState, CarWorld
 from mamps.disturbances import DisturbanceMode, make_disturbance
 from mamps.episode import Episode, episode_keys
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, evaluate_episodes
-from mamps.named import SETTINGS, cached_policy, make_shield
+from mamps.named import SETTINGS, cached_policy
 from mamps.options import WORLD_FLAGS, WorldFlags, build_world, flag_message
 from mamps.outputs import output_files, output_folder
-from mamps.shield import METHODS
+from mamps.shield import METHODS, make_shield
 
 
 def _hint(default: str) -> Any:

@@ -1,4 +1,6 @@
-"""Policies and shields by name: the lookup of the command line and the experiments.
+"""Policies by name: the lookup of the command line and the experiments.
+
+Shields by name are `mamps.shield.make_shield`.
 
 Above both the evaluation and the trainer (it loads the trainer's checkpoints), below the
 commands.
@@ -8,12 +10,10 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Any
 
 from mamps.baselines import SCRIPTED, observation_policy
 from mamps.cars import CarWorld
 from mamps.episode import Policy
-from mamps.shield import Shield
 
 SETTINGS: tuple[tuple[int, int], ...] = ((3, 3), (3, 4), (4, 3), (4, 4))
 """The paper's settings, (agents, obstacles): those of its experiment and of the shipped
@@ -84,8 +84,3 @@ def cached_policy(name: str, world: CarWorld) -> Policy:
 @functools.lru_cache(maxsize=64)
 def _named_policy(name: str, world: CarWorld) -> Policy:
     return make_policy(name, world)
-
-
-def make_shield(world: CarWorld, method: str, horizon: int | None = None) -> Any:
-    """The shield for a method name (one of `mamps.shield.METHODS`, checked by `Shield`)."""
-    return Shield(world, method=method, horizon=horizon)

@@ -449,6 +449,21 @@ class Shield(eqx.Module):
         return self(state, proposed)[0]
 
 
+def make_shield(
+    system: MultiAgentSystem, method: str | None, horizon: int | None = None
+) -> Shield | None:
+    """The shield of `system` for a method name (one of `METHODS`), or None for None.
+
+    None means no shield and no check at all (the episode program then executes the
+    proposals as they are); "none" is a shield that executes them and reports one check.
+    Every caller that makes a shield from a name (the command line, the evaluation, the
+    trainer, the environment adapters) makes it here.
+    """
+    if method is None:
+        return None
+    return Shield(system, method=method, horizon=horizon)
+
+
 def resolve_horizon(system: MultiAgentSystem, horizon: int | None) -> int:
     """The rollout length to use: `horizon`, or the system's `recovery_horizon` for None."""
     if horizon is None:

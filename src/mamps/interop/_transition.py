@@ -34,12 +34,13 @@ class Transition(eqx.Module):
 
 @functools.cache
 def make_shield(world: CarWorld, method: str | None) -> Any:
-    """The `mamps.Shield` of `world` for `method`, or None (validates the method)."""
-    if method is None:
-        return None
-    from mamps.shield import Shield
+    """The `mamps.Shield` of `world` for `method`, or None (validates the method).
 
-    return Shield(world, method=method)
+    One object per (world, method), so that the adapters' jitted steps are shared.
+    """
+    from mamps.shield import make_shield as by_name
+
+    return by_name(world, method)
 
 
 def transition(world: CarWorld, shield: Any, state: CarState, proposed: Array) -> Transition:

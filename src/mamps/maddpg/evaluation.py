@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
-import equinox as eqx
 import jax
 from jax import Array
 
 from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
-from mamps.episode import Actor, Outcomes, episode_fn, outcomes
+from mamps.episode import Actor, Outcomes, outcomes, run_episodes
 from mamps.maddpg.train import EVAL_STREAM
 
 EvalResult = Outcomes
@@ -23,27 +22,20 @@ def eval_keys(seed: int, episodes: int) -> Array:
     return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM), episodes)
 
 
-def rollout_outcomes(
-    world: CarWorld, policy: Actor, key: Array, shield: Any = None, disturb: Disturb | None = None
-) -> Outcomes:
-    """One episode of `episode_steps` steps (unbatched), under `shield` (None: no shield).
-
-    It runs the same episode program as `mamps evaluate` (`mamps.episode.episode_fn`), with
-    the slips `disturb` draws (`mamps.disturbances`; needed, and only allowed, where the world
-    is disturbed). Safe means swept-safe at every step (no contact between samples either).
-    """
-    _check_disturb(world, disturb)
-    run = episode_fn(world, observation_policy(world, policy), shield, world.episode_steps, disturb)
-    return outcomes(run(key))
-
-
 def evaluate_policy(
     world: CarWorld, policy: Actor, keys: Array, shield: Any = None, disturb: Disturb | None = None
 ) -> Outcomes:
-    """Outcomes of one episode per key, all episodes vmapped in one compiled program."""
-    return eqx.filter_jit(jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield, disturb)))(
-        keys
-    )
+    """Per-agent outcomes of one `episode_steps`-step episode per key, under `shield`.
+
+    The episodes are those of `mamps evaluate` (`mamps.episode.run_episodes`, the one
+    episode program), with the slips `disturb` draws (`mamps.disturbances`; needed, and only
+    allowed, where the world is disturbed). Safe means swept-safe at every step (no contact
+    between samples either). An actor that is a pytree of its weights (`eqx.Partial(act,
+    actors, world)`) reuses the compiled program for new weights.
+    """
+    _check_disturb(world, disturb)
+    episodes = run_episodes(world, observation_policy(world, policy), shield, keys, None, disturb)
+    return outcomes(episodes)
 
 
 def _check_disturb(world: CarWorld, disturb: Disturb | None) -> None:

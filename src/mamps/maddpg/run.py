@@ -30,8 +30,9 @@ from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
-from mamps.maddpg.evaluation import EvalResult, eval_keys, rollout_outcomes
-from mamps.maddpg.policy import policy_from_actors, save_policy
+from mamps.maddpg.evaluation import EvalResult, eval_keys, evaluate_policy
+from mamps.maddpg.networks import act
+from mamps.maddpg.policy import save_policy
 from mamps.maddpg.train import (
     TrainState,
     init_state,
@@ -81,10 +82,10 @@ def make_evaluator(
     chosen, under that shield and those slips.
     """
 
-    @eqx.filter_jit
     def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
-        policy = policy_from_actors(actors, world)
-        return jax.vmap(lambda k: rollout_outcomes(world, policy, k, shield, disturb))(keys)
+        # a pytree of the weights: every evaluation of the run reuses one compiled program
+        actor = eqx.Partial(act, actors, world)
+        return evaluate_policy(world, actor, keys, shield, disturb)
 
     return evaluate
 

@@ -122,11 +122,9 @@ class _Collect(eqx.Module):
 
 def training_shield(world: CarWorld, cfg: TrainConfig) -> Any:
     """The shield a run collects and evaluates under (None for `shield="none"`)."""
-    if cfg.shield == "none":
-        return None
-    from mamps.shield import Shield
+    from mamps.shield import make_shield
 
-    return Shield(world, method=cfg.shield)
+    return make_shield(world, None if cfg.shield == "none" else cfg.shield)
 
 
 def training_disturbance(world: CarWorld, cfg: TrainConfig) -> Disturb | None:
