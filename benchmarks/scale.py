@@ -10,7 +10,7 @@ has stopped). Each row times batch-1 decisions of `jax.jit(Shield(world, "mamps"
 CPU async dispatch off (median and p99 over `--calls` calls cycling through the states), on
 the same states:
 
-- brake, broad phase: `CarWorld(backup_policy="brake", broad_phase="on")` (mamps.braking);
+- brake, broad phase: `CarWorld(backup_policy="brake", broad_phase="on")` (mamps.cars.broad_phase);
 - brake, dense: the same world with `broad_phase="off"` (every pair at every rollout step),
   as the ratio's reference, up to `--dense-max` agents;
 - swerve (the library's default backup; it has no broad phase, its rollouts depend on the

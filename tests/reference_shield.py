@@ -1,6 +1,6 @@
 """A literal NumPy transcription of the paper's Algorithms 1-3, equation (1) and the car world.
 
-Independent of `mamps` on purpose (it imports neither cars.py nor shield.py): the tests and
+Independent of `mamps` on purpose (it imports neither mamps.cars nor mamps.shield): the tests and
 the benchmark compare the JAX shield with it decision for decision.
 
 - The car world (Section II, Appendix): Euler kinematic bicycle in float32, actions clipped,

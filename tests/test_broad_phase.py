@@ -1,4 +1,4 @@
-"""The braking broad phase (mamps.braking, mamps.geometry) decides exactly as the dense test."""
+"""The braking broad phase (mamps.cars.broad_phase) decides exactly as the dense test."""
 
 from __future__ import annotations
 
@@ -15,9 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamps import CarState, CarWorld, Shield, ShieldInfo, braking, check_system
+from mamps import CarState, CarWorld, Shield, ShieldInfo, check_system
 from mamps.baselines import adversarial_policy, goal_policy, random_policy
-from mamps.geometry import sweep_pairs
+from mamps.cars import broad_phase
+from mamps.geometry import broad_phase_slack, sweep_pairs
 
 MODES = ("swept", "sampled")
 FIELDS = ("use_learned", "recoverable", "certified", "iterations")
@@ -96,7 +97,7 @@ def comparison(w: CarWorld) -> Callable[[CarState, jax.Array], tuple[Decisions, 
 def fast_path(w: CarWorld, s: CarState, proposed: jax.Array) -> jax.Array:
     """Whether the broad phase (not its dense fallback) decides at this state."""
     first = jnp.where(jnp.all(jnp.isfinite(proposed), -1)[:, None], proposed, w.backup(s))
-    return braking.recovery_check(w, s, first, w.recovery_horizon)[1]
+    return broad_phase.recovery_check(w, s, first, w.recovery_horizon)[1]
 
 
 def assert_same(a: Decisions, b: Decisions) -> None:
@@ -150,8 +151,8 @@ def pair_world(safety: str) -> CarWorld:
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def stopping(w: CarWorld, start: CarState) -> braking.Tracks:
-    return braking.trajectories(w, start, w.backup(start), w.recovery_horizon)
+def stopping(w: CarWorld, start: CarState) -> broad_phase.Tracks:
+    return broad_phase.trajectories(w, start, w.backup(start), w.recovery_horizon)
 
 
 @pytest.mark.slow
@@ -162,7 +163,7 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
     along y (across the sweep's strips): same decisions."""
     w = pair_world(safety)
     clear = w.agent_clearance
-    slack = float(braking.broad_phase_slack(jnp.float32(3.0)))
+    slack = float(broad_phase_slack(jnp.float32(3.0)))
     states, proposals = [], []
     for gap in (clear, clear + slack):
         for ulps in (-2, -1, 0, 1, 2):

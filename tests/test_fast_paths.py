@@ -1,11 +1,11 @@
 """The shield's fast paths decide exactly as the plain rollout.
 
 Three speed-ups of a swerve rollout step (docs/benchmarks.md): the swerve's nearest
-object by one variadic reduction (`CarWorld._swerve_steer`, N + M <= 16), the fused
+object by one variadic reduction (`mamps.cars.backups.swerve_steer`, N + M <= 16), the fused
 `CarWorld.backup_step` and the early decision `CarWorld.recovers_within`. Each must leave every
 decision (use_learned, recoverable, certified, iterations, actions) the same bit for bit.
 `Plain` below is the car world without them: the swerve by min-reductions (the formulation
-`_swerve_steer` takes beyond 16 neighbours), `step(state, backup(state))`, and no early
+`swerve_steer` takes beyond 16 neighbours), `step(state, backup(state))`, and no early
 decision.
 """
 
@@ -20,21 +20,19 @@ import numpy as np
 import pytest
 
 from mamps import CarState, CarWorld, Shield, check_system
-from mamps.cars import F32, _sincos
+from mamps.cars import F32, Backup, Brake, Committed, Swerve, _sincos
+from mamps.cars.clearances import clearances
 from mamps.geometry import pairwise
 from mamps.shield import _backup_rollout
 from mamps.system import step_checks
 from memories import steering_memory
 
 
-class Plain(CarWorld):
-    """The car world with the shield's fast paths taken out (same dynamics and safety)."""
+class PlainSwerve(Swerve):
+    """The swerve's steering by min-reductions, whatever the number of neighbours."""
 
-    backup_step = None
-    recovers_within = None
-
-    def _swerve_steer(self, state: CarState) -> jax.Array:
-        _, mask = self._clearances()
+    def steer(self, world: CarWorld, state: CarState) -> jax.Array:
+        _, mask = clearances(world)
         p, th = state.positions, state.headings
         qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))
         dx, dy = -qx, -qy
@@ -47,8 +45,26 @@ class Plain(CarWorld):
         at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
         nearest = jnp.min(jnp.where(at_min, index, dist_sq.shape[1]), axis=1, keepdims=True)
         side = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1)
-        away = jnp.where(side > 0, -F32(self.max_steer), F32(self.max_steer))
+        away = jnp.where(side > 0, -F32(world.max_steer), F32(world.max_steer))
         return jnp.where(jnp.any(candidate, axis=1), away, F32(0))
+
+
+class PlainCommitted(Committed, PlainSwerve):
+    """The committed backup over `PlainSwerve`'s steering."""
+
+
+PLAIN_BACKUPS = {"brake": Brake(), "swerve": PlainSwerve(), "committed": PlainCommitted()}
+
+
+class Plain(CarWorld):
+    """The car world with the shield's fast paths taken out (same dynamics and safety)."""
+
+    backup_step = None
+    recovers_within = None
+
+    @property
+    def backup_object(self) -> Backup:
+        return PLAIN_BACKUPS[self.backup_policy]
 
 
 def plain(world: CarWorld) -> Plain:
@@ -301,7 +317,7 @@ def test_stopping_bounds_cover_the_slowest_profile_through_step(
             return (nxt, steps + (x.speeds[0] > 0)), None
 
         (end, steps), _ = jax.lax.scan(body, (state, jnp.int32(0)), None, length=400)
-        reach, stop = world._stopping_bounds(state.speeds)
+        reach, stop = world.backup_object.stopping_bounds(world, state.speeds)
         return jnp.abs(end.agents[0, 0]), steps, reach[0], stop[0]
 
     path, steps, reach, stop = map(np.asarray, profile(jnp.asarray(speeds)))

@@ -24,7 +24,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from mamps import baselines
-from mamps.cars import CarState, CarWorld
+from mamps.cars import CarState, CarWorld, robust
+from mamps.cars.backups import swerve_steer
 from mamps.cli import main
 from mamps.disturbances import adversarial_slip, make_disturbance, random_slip
 from mamps.episode import episode_keys, outcomes, run_episodes, shielded_step
@@ -255,7 +256,7 @@ def test_the_swerve_is_trusted_only_where_its_steering_is_determined():
     def determined(obstacles, slip):
         s = world.make_state(agents=moving, goals=[[0.0, 0.9]], obstacles=obstacles)
         s = with_slip(s, jnp.asarray([slip], jnp.float32))
-        return bool(world._swerve_determined(s)[0]), bool(world.safe_step(s, s)[0])
+        return bool(robust.swerve_determined(world, s)[0]), bool(world.safe_step(s, s)[0])
 
     far = [0.9, -0.9]
     assert determined([[0.6, 0.02], far], 0.01) == (True, True)  # clearly to the left
@@ -333,8 +334,10 @@ def test_where_the_swerve_is_determined_every_slip_steers_it_alike():
             unit = np.stack([np.cos(angle), np.sin(angle)], -1)
             length = np.sqrt(rng.random((len(theta), 3, 1)))
         moves.append(unit * length * np.asarray(states.slip)[..., None])
-    steer = jax.jit(jax.vmap(world._swerve_steer))
-    determined = np.asarray(jax.jit(jax.vmap(world._swerve_determined))(states))
+    steer = jax.jit(jax.vmap(functools.partial(swerve_steer, world)))
+    determined = np.asarray(
+        jax.jit(jax.vmap(functools.partial(robust.swerve_determined, world)))(states)
+    )
     nominal = np.asarray(steer(states))
     for move in moves:
         true = eqx.tree_at(
@@ -355,7 +358,7 @@ def test_a_slow_car_with_room_to_stop_need_not_know_its_steering():
     slips included) keeps clear of every other disc; a millimetre less room and it is not."""
     world = CarWorld(n_agents=1, n_obstacles=1, backup_policy="swerve", disturbance=0.05)
     speed, slip = 0.1, 0.02
-    reach, _ = world._stopping_bounds(jnp.asarray([speed], jnp.float32))
+    reach, _ = world.backup_object.stopping_bounds(world, jnp.asarray([speed], jnp.float32))
     radius = float(reach[0]) * 1.05 + slip
     for extra, clear in ((0.004, True), (-0.001, False)):
         x = world.obstacle_clearance + radius + extra
@@ -363,8 +366,8 @@ def test_a_slow_car_with_room_to_stop_need_not_know_its_steering():
             agents=[[0.0, 0.0, speed, 0.0]], goals=[[0.0, 0.9]], obstacles=[[x, 0.0]]
         )
         s = with_slip(s, [slip])
-        assert not bool(world._swerve_determined(s)[0])  # dead ahead: which way is unsure
-        assert bool(world._clear_whatever_it_steers(s)[0]) == clear
+        assert not bool(robust.swerve_determined(world, s)[0])  # dead ahead: which way is unsure
+        assert bool(robust.clear_whatever_it_steers(world, s)[0]) == clear
         assert bool(world.safe_step(s, s)[0]) == clear
 
 

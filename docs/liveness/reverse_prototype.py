@@ -29,7 +29,7 @@ from common import arguments, outcome_cells
 from jax import Array
 
 from mamps import CarState, CarWorld, Shield
-from mamps.cars import F32
+from mamps.cars import F32, dynamics
 from mamps.episode import episode_keys, run_episodes
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.policy import load_policy_file, shipped_policy_path, shipped_world
@@ -44,21 +44,29 @@ class Reverse(CarWorld):
 
     recovers_within = None  # type: ignore[assignment]  (its stopping bound assumes v >= 0)
 
-    def _euler(self, agents: Array, accel: Array, steer: Array, sincos: Any) -> Array:
-        x, y, v, theta = (agents[..., i] for i in range(4))
-        dt = F32(self.dt)
-        sin, cos = sincos(theta)
-        speed = jnp.clip(v + accel * dt, F32(-REVERSE_SPEED), F32(self.max_speed))
-        speed = jnp.where(((v > 0) & (speed < 0)) | ((v < 0) & (speed > 0)), F32(0), speed)
-        heading = theta + (v / F32(self.wheelbase)) * self._tan_steer(steer) * dt
-        return jnp.stack([x + v * cos * dt, y + v * sin * dt, speed, heading], axis=-1)
-
     def backup(self, state: CarState) -> Array:
         """Brake towards rest: the swerve forward, straight in reverse, zero at rest."""
         forward = CarWorld.backup(self, state)
         v = state.speeds
         accel = jnp.where(v > 0, forward[:, 0], jnp.where(v < 0, F32(self.max_accel), F32(0)))
         return jnp.stack([accel, jnp.where(v > 0, forward[:, 1], F32(0))], axis=-1)
+
+
+def reverse_euler(world: CarWorld, agents: Array, accel: Array, steer: Array, sincos: Any) -> Array:
+    """The Euler step's formula, with `Reverse`'s speeds in a `Reverse` world."""
+    if not isinstance(world, Reverse):
+        return FORWARD_EULER(world, agents, accel, steer, sincos)
+    x, y, v, theta = (agents[..., i] for i in range(4))
+    dt = F32(world.dt)
+    sin, cos = sincos(theta)
+    speed = jnp.clip(v + accel * dt, F32(-REVERSE_SPEED), F32(world.max_speed))
+    speed = jnp.where(((v > 0) & (speed < 0)) | ((v < 0) & (speed > 0)), F32(0), speed)
+    heading = theta + (v / F32(world.wheelbase)) * dynamics.tan_steer(world, steer) * dt
+    return jnp.stack([x + v * cos * dt, y + v * sin * dt, speed, heading], axis=-1)
+
+
+FORWARD_EULER = dynamics.euler
+dynamics.euler = reverse_euler  # the library's one step formula, replaced for this prototype
 
 
 def evaluate(path: Path, episodes: int) -> None:

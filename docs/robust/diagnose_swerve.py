@@ -3,10 +3,10 @@
 Run: `.venv/bin/python docs/robust/diagnose_swerve.py [--disturbance D] [--episodes E]`.
 
 A diagnosis, not a shield: two of the three variants below are UNSOUND (they trust the
-swerve's nominal steering where slip could change it) and exist only to measure how much
-of the robust swerve's lost Pr(goal) each part of `CarWorld._swerve_determined` costs. Each
-runs `mamps evaluate` in a fresh interpreter (4A4O, the shield-trained policy, MAMPS with
-D2 = D, adversarial slips, seed 0), the rule replaced by monkeypatching there:
+swerve's nominal steering where slip could change it) and exist only to measure how much of
+the robust swerve's lost Pr(goal) each part of `mamps.cars.robust.swerve_determined` costs.
+Each runs `mamps evaluate` in a fresh interpreter (4A4O, the shield-trained policy, MAMPS
+with D2 = D, adversarial slips, seed 0), the rule replaced by monkeypatching there:
 
 - `sound`: the library's rule, unchanged.
 - `trust-beside`: also trusted where no object is surely ahead but some may be (objects
@@ -29,23 +29,24 @@ VARIANTS = ("sound", "trust-beside", "trust-all")
 CHILD = """
 import sys
 import jax.numpy as jnp
-from mamps.cars import F32, CarWorld
+from mamps.cars import F32, robust
+from mamps.cars.clearances import in_car_frames
 from mamps.cli import main
 
 variant, disturbance, episodes, out = sys.argv[1:5]
-rule = CarWorld._swerve_determined
+rule = robust.swerve_determined
 
 
-def trust_beside(self, state):
-    mask, dx, dy, ahead, left = self._in_car_frames(state)
-    e = state.slip[:, None] + jnp.concatenate([state.slip, jnp.zeros(self.n_obstacles, F32)])
-    return rule(self, state) | ~jnp.any(mask & (ahead > e), axis=1)
+def trust_beside(world, state):
+    mask, dx, dy, ahead, left = in_car_frames(world, state)
+    e = state.slip[:, None] + jnp.concatenate([state.slip, jnp.zeros(world.n_obstacles, F32)])
+    return rule(world, state) | ~jnp.any(mask & (ahead > e), axis=1)
 
 
 if variant == "trust-beside":
-    CarWorld._swerve_determined = trust_beside
+    robust.swerve_determined = trust_beside
 elif variant == "trust-all":
-    CarWorld._swerve_determined = lambda self, state: jnp.ones(self.n_agents, bool)
+    robust.swerve_determined = lambda world, state: jnp.ones(world.n_agents, bool)
 main([
     "evaluate", "--agents", "4", "--obstacles", "4", "--policy", "maddpg-shielded",
     "--backup", "swerve", "--methods", "mamps", "--disturbance", disturbance,

@@ -1,7 +1,7 @@
 """Geometry of discs in the plane: pairwise offsets, swept contact tests and a broad phase.
 
 The car world's safety checks (`CarWorld.safe`, `safe_step`, `step_checks`, its reward and
-the braking broad phase in `mamps.braking`) are all built from these functions, so that the
+the braking broad phase in `mamps.cars.broad_phase`) are all built from these functions, so that the
 dense test and the broad phase compute each pair's contact with the same float operations.
 """
 

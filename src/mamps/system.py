@@ -33,7 +33,7 @@ class MultiAgentSystem(Protocol):
     after one step in which agent i takes `first_actions[i]` where b_i and its backup action
     otherwise. The shield calls it once per decision and uses `check` for every configuration
     where `complete` (a bool array) holds, and its generic rollout elsewhere; returning None
-    means "no fast check here". The car world's broad phase (`mamps.braking`) is one;
+    means "no fast check here". The car world's broad phase (`mamps.cars.broad_phase`) is one;
     `check_system` compares it with the generic rollout.
 
     Optional: `backup_step(state) -> next_state`, exactly `step(state, backup(state))`

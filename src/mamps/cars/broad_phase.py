@@ -1,30 +1,40 @@
-"""The car world's exact broad phase for its straight braking backup ("brake").
+"""The car world's exact broad phase for a backup whose rollouts are per car ("brake").
 
-Under the braking backup every car's rollout depends on its own state alone: it brakes in a
-straight line. So, once per shield decision, the trajectories of both possible first actions
-of every car (its proposed action or the backup) are simulated with the world's own `step`,
-a sort-and-sweep in strips over their bounding boxes (`mamps.geometry.sweep_pairs`) finds
-the pairs of cars (and car-obstacle pairs) that can come within a clearance at all, and for
-those pairs only the first contact step of each combination of first actions is computed
-with the dense test's formula (four for two cars, two for a car and an obstacle, which has
-one trajectory). A recoverability check of a configuration b is then a lookup: agent i is
-recoverable when it stops (speed 0) within the horizon before its first contact. This equals
-the shield's generic rollout bit for bit (tests/test_broad_phase.py) and is reported
-incomplete (the shield then runs its generic rollout) when the pair list would overflow its
-capacity.
+Under the braking backup (`Backup.per_car`) every car's rollout depends on its own state
+alone: it brakes in a straight line. So, once per shield decision, the trajectories of both
+possible first actions of every car (its proposed action or the backup) are simulated with
+the world's own `step`, a sort-and-sweep in strips over their bounding boxes
+(`mamps.geometry.sweep_pairs`) finds the pairs of cars (and car-obstacle pairs) that can
+come within a clearance at all, and for those pairs only the first contact step of each
+combination of first actions is computed with the dense test's formula (four for two cars,
+two for a car and an obstacle, which has one trajectory). A recoverability check of a
+configuration b is then a lookup: agent i is recoverable when it stops (speed 0) within the
+horizon before its first contact. This equals the shield's generic rollout bit for bit
+(tests/test_broad_phase.py) and is reported incomplete (the shield then runs its generic
+rollout) when the pair list would overflow its capacity.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
 
-from mamps.cars import CarState, CarWorld, _sincos
+from mamps.cars import trig
+from mamps.cars.clearances import clearances
+from mamps.cars.dynamics import euler
+from mamps.cars.state import CarState
 from mamps.geometry import broad_phase_slack, segment_within, sweep_pairs, within
+
+if TYPE_CHECKING:
+    from mamps.cars.world import CarWorld
+
+BROAD_PHASE_MIN_AGENTS = 64
+"""Agents from which `broad_phase="auto"` turns the braking broad phase on."""
 
 
 def wide_capacity(world: CarWorld) -> int:
@@ -77,19 +87,19 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     """`Tracks` for the backup (variant 0) and `first_actions` (variant 1).
 
     The first step is the world's `step`; the `horizon - 1` braking steps after it are its
-    formula `_euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 .. horizon), for both
-    variants at once, CONTACT_CHUNK steps per loop iteration (TRAJECTORY_UNROLL of them
-    unrolled at a time: a loop iteration costs XLA's CPU backend more than a step, and each
-    unrolled step costs compile time), and only until the last car stops: a car at rest
-    stays where it is, bit for bit (x + 0 cos dt == x), so the rest of each row repeats its
-    last position.
+    formula `dynamics.euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 ..
+    horizon), for both variants at once, CONTACT_CHUNK steps per loop iteration
+    (TRAJECTORY_UNROLL of them unrolled at a time: a loop iteration costs XLA's CPU backend
+    more than a step, and each unrolled step costs compile time), and only until the last
+    car stops: a car at rest stays where it is, bit for bit (x + 0 cos dt == x), so the rest
+    of each row repeats its last position.
     """
     brake = world.backup(state)
     accel, steer = brake[:, 0], brake[:, 1]
     start = jnp.stack([world.step(state, a).agents for a in (brake, first_actions)])  # (2, N, 4)
     # Braking straight keeps the heading (theta + (v / L) tan(0) dt == theta exactly), so the
     # steps' sin and cos are taken once.
-    sincos = _sincos(start[..., 3])
+    sincos = trig.sincos(start[..., 3])
     never = horizon + 1
     chunks = max(1, -(-(horizon - 1) // CONTACT_CHUNK))  # of the steps k = 2 .. horizon
 
@@ -106,7 +116,7 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     def body(c: Loop) -> Loop:
         def step(carry: tuple[Array, Array], j: Array) -> tuple[tuple[Array, Array], Array]:
             agents, stop = carry
-            nxt = world._euler(agents, accel, steer, lambda _: sincos)
+            nxt = euler(world, agents, accel, steer, lambda _: sincos)
             k = 2 + CONTACT_CHUNK * c.chunk + j
             stop = jnp.where((stop == never) & (nxt[..., 2] == 0) & (k <= horizon), k, stop)
             return (nxt, stop), nxt[..., :2]
@@ -289,7 +299,7 @@ def recovery_check(
     n = world.n_agents
     tracks = trajectories(world, state, first_actions, horizon)
     pairs = candidate_pairs(world, state, tracks)
-    clear_sq = jnp.asarray(world._clearances()[0])
+    clear_sq = jnp.asarray(clearances(world)[0])
     stop = jnp.minimum(jnp.max(tracks.stop, axis=0), horizon)
 
     def track_rows(index: Array) -> list[tuple[Array, Array]]:

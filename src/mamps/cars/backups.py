@@ -1,0 +1,254 @@
+"""The car world's backup policies, as objects behind one small protocol (`Backup`).
+
+`CarWorld.backup_policy` names one of `BACKUPS`; the world, its shield's rollouts, the broad
+phase and the slip tube ask that object what they need (its actions, how it brakes, whether
+it keeps a steering memory, whether a car's rollout reads the other cars, when a disturbed
+rollout can be trusted), never the name. A new backup is one class and one registry entry.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from mamps.cars import robust
+from mamps.cars.clearances import in_car_frames
+from mamps.cars.state import F32, CarState
+
+if TYPE_CHECKING:
+    from mamps.cars.world import CarWorld
+
+
+@runtime_checkable
+class Backup(Protocol):
+    """A backup policy of the car world: what the world and its shield need of it."""
+
+    memory: bool
+    """Its actions read each car's last executed backup steering (`CarState.steer`), which
+    the world's states then keep."""
+    per_car: bool
+    """Car i's rollout under it reads car i's state alone (straight braking): the condition
+    of the exact broad phase (`mamps.cars.broad_phase`)."""
+
+    def actions(self, world: CarWorld, state: CarState) -> Array:
+        """The backup's actions (N, 2) at `state`: finite and within the action limits."""
+        ...
+
+    def braking_profile(self, world: CarWorld) -> tuple[float, float]:
+        """(s, f): every step brakes by max_accel dt above speed s and by f of it at or below.
+
+        The slowest profile its steps match or beat (the brake: (0, 1)).
+        """
+        ...
+
+    def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
+        """Upper bounds (N,) on the path length and on the steps to rest from `speeds`."""
+        ...
+
+    def trusted(self, world: CarWorld, state: CarState) -> Array | None:
+        """bool[N]: a disturbed rollout of car i from `state` is the nominal one within the slips.
+
+        Where its actions cannot change for any position within the slips, the
+        slip-inflated checks bound the rollout; None: everywhere (actions that do not read
+        the positions).
+        """
+        ...
+
+
+def brake_action(world: CarWorld) -> Array:
+    """(2,) full braking, straight: the action of the brake (and of a non-finite proposal)."""
+    return jnp.asarray([-world.max_accel, 0.0], F32)
+
+
+def stopping_bounds(
+    world: CarWorld, speeds: Array, slow_speed: float, fraction: float
+) -> tuple[Array, Array]:
+    """Upper bounds (N,) on the path length and on the steps to rest under a braking profile.
+
+    The profile, which every backup step matches or beats: the speed falls by d = max_accel
+    dt above s = `slow_speed` and by f d at or below it (f = `fraction`; the brake: s = 0,
+    f = 1). Its Euler path from speed v (each step moves v dt, the speed at its start) sums
+    to at most (max(v, s)^2 - s^2) / (2 a) + min(v, s)^2 / (2 f a) + (v + 2 d) dt / 2, in at
+    most (max(v, s) - s) / d + min(v, s) / (f d) + 1 steps; a few steps are added for
+    float32 rounding.
+    """
+    v = jnp.abs(speeds)
+    a, dt = F32(world.max_accel), F32(world.dt)
+    d = a * dt
+    s, f = F32(slow_speed), F32(fraction)
+    hi, lo = jnp.maximum(v, s), jnp.minimum(v, s)
+    reach = (hi * hi - s * s) / (2 * a) + lo * lo / (2 * f * a) + (v + 2 * d) * dt / 2
+    stop_steps = ((hi - s) / d + lo / (f * d)) * F32(1.001) + 3
+    return reach, stop_steps
+
+
+def recovery_horizon(world: CarWorld) -> int:
+    """States a backup rollout needs so that an agent at max_speed is seen at rest.
+
+    Counted by running the float32 speed update of the backup's braking profile, so
+    rounding cannot fool it; one more state is added when the profile brakes gently (f < 1),
+    in case XLA's fused multiply-add rounds the gentle decrement down.
+    """
+    slow_speed, fraction = world.backup_object.braking_profile(world)
+    v, steps = np.float32(world.max_speed), 0
+    dt = np.float32(world.dt)
+    full = np.float32(-world.max_accel) * dt
+    gentle = np.float32(-world.max_accel * fraction) * dt
+    slow = fraction < 1
+    while v > 0:
+        dv = gentle if slow and v <= np.float32(slow_speed) else full
+        v = np.clip(v + dv, np.float32(0), np.float32(world.max_speed))
+        steps += 1
+    return steps + 1 + int(slow)
+
+
+class Brake:
+    """The paper's backup: full braking, zero steering."""
+
+    memory = False
+    per_car = True
+
+    def actions(self, world: CarWorld, state: CarState) -> Array:
+        """Full braking, straight, for every car."""
+        return jnp.broadcast_to(brake_action(world), (world.n_agents, 2))
+
+    def braking_profile(self, world: CarWorld) -> tuple[float, float]:
+        """Full braking all the way: (0, 1)."""
+        return 0.0, 1.0
+
+    def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
+        """`stopping_bounds` of full braking."""
+        return stopping_bounds(world, speeds, *self.braking_profile(world))
+
+    def trusted(self, world: CarWorld, state: CarState) -> Array | None:
+        """None: braking straight does not read the positions."""
+        return None
+
+
+class Swerve:
+    """Steer at full lock away from the nearest object ahead while braking.
+
+    The steering is at its limit away from the nearest robot or obstacle centre ahead of
+    the car (forward component > 0 in its own frame; turning left when it lies dead ahead),
+    straight when nothing is ahead; full braking, except that a car at or below
+    `swerve_slow_speed` that steers brakes at `swerve_decel_fraction` of it, turning
+    further before it stops.
+    """
+
+    memory = False
+    per_car = False
+
+    def steer(self, world: CarWorld, state: CarState) -> Array:
+        """(N,) its steering: `swerve_steer`."""
+        return swerve_steer(world, state)
+
+    def actions(self, world: CarWorld, state: CarState) -> Array:
+        """The steering of `steer` with its braking (gentle while steering when slow)."""
+        steer = self.steer(world, state)
+        gentle = (steer != 0) & (state.speeds <= F32(world.swerve_slow_speed))
+        decel = F32(world.max_accel * world.swerve_decel_fraction)
+        accel = jnp.where(gentle, -decel, -F32(world.max_accel))
+        return jnp.stack([accel, steer], axis=-1)
+
+    def braking_profile(self, world: CarWorld) -> tuple[float, float]:
+        """(`swerve_slow_speed`, `swerve_decel_fraction`)."""
+        return world.swerve_slow_speed, world.swerve_decel_fraction
+
+    def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
+        """`stopping_bounds` of its slowest profile, whatever it steers."""
+        return stopping_bounds(world, speeds, *self.braking_profile(world))
+
+    def trusted(self, world: CarWorld, state: CarState) -> Array:
+        """Its steering is determined within the slips, or the car is clear whatever it steers."""
+        return robust.swerve_determined(world, state) | robust.clear_whatever_it_steers(
+            world, state
+        )
+
+
+class Committed(Swerve):
+    """The swerve, except that a car whose last step executed its action at full lock keeps it.
+
+    `state.steer` = +-max_steer (the car's last step executed this backup's action, steering
+    at full lock) holds that steering until the car stops: it then no longer depends on the
+    positions, so a disturbed rollout can trust it where the swerve's would be uncertain.
+    """
+
+    memory = True
+
+    def steer(self, world: CarWorld, state: CarState) -> Array:
+        """The swerve's steering, or the memory's where it holds a full lock."""
+        steer = super().steer(world, state)
+        return jnp.where(committed(world, state), steering_memory(state), steer)
+
+    def trusted(self, world: CarWorld, state: CarState) -> Array:
+        """The swerve's rule, or the steering is the memory's."""
+        return super().trusted(world, state) | committed(world, state)
+
+
+BACKUPS: dict[str, Backup] = {"brake": Brake(), "swerve": Swerve(), "committed": Committed()}
+"""The backup of each `CarWorld.backup_policy` name."""
+BackupName = Literal["brake", "swerve", "committed"]
+BACKUP_POLICIES: tuple[str, ...] = tuple(BACKUPS)
+"""The car world's backup policies by name (see `CarWorld.backup_policy`)."""
+
+
+def steering_memory(state: CarState) -> Array:
+    """`state.steer`, which a committed world's backup needs (a clear error if absent)."""
+    if state.steer is None:
+        raise ValueError(
+            'backup_policy="committed" reads each car\'s last steering from '
+            "CarState.steer, and this state has none: make states with this world's "
+            "reset or make_state, or pass steer= (zeros for a start) to CarState."
+        )
+    return jnp.asarray(state.steer, F32)
+
+
+def committed(world: CarWorld, state: CarState) -> Array:
+    """bool[N]: car i's memory holds a full lock, which the committed backup holds.
+
+    That is, its last step executed the backup's action, steering at full lock.
+    """
+    return jnp.abs(steering_memory(state)) == F32(world.max_steer)
+
+
+def swerve_steer(world: CarWorld, state: CarState) -> Array:
+    """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer.
+
+    The nearest is the first index at the smallest distance (argmin's choice). With up
+    to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
+    whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 takes
+    0.48 us against 0.61 us with separate reductions); with more, plain min-reductions,
+    as XLA's CPU variadic reduction is a slow scalar path on long rows (argmin costs 23x
+    a braking rollout step at N = 64). Both give the same steering bit for bit.
+    """
+    mask, dx, dy, ahead, left = in_car_frames(world, state)
+    candidate = mask & (ahead > 0)
+    dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
+    k = dist_sq.shape[1]
+
+    def nearer(a: tuple[Array, ...], b: tuple[Array, ...]) -> tuple[Array, ...]:
+        # (distance, index, on the left, anything ahead): the lexicographic min of
+        # (distance, index) with its side, and an OR; associative and commutative.
+        first = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+        return (
+            *(jnp.where(first, x, y) for x, y in zip(a[:3], b[:3], strict=True)),
+            a[3] | b[3],
+        )
+
+    if k <= 16:
+        index = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32)[None], dist_sq.shape)
+        operands = jax.lax.stop_gradient((dist_sq, index, left > 0, candidate))
+        init = (F32(jnp.inf), jnp.int32(k), False, False)
+        _, _, on_left, any_ahead = jax.lax.reduce(operands, init, nearer, (1,))
+    else:
+        index = jnp.arange(k, dtype=jnp.int32)[None]
+        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
+        nearest = jnp.min(jnp.where(at_min, index, k), axis=1, keepdims=True)
+        on_left = jnp.sum(jnp.where(index == nearest, left, F32(0)), axis=1) > 0
+        any_ahead = jnp.any(candidate, axis=1)
+    away = jnp.where(on_left, -F32(world.max_steer), F32(world.max_steer))
+    return jnp.where(any_ahead, away, F32(0))
