@@ -377,43 +377,49 @@ def test_import_mamps_is_light_and_changes_no_jax_setting():
     assert _python(code, _environment(XLA_FLAGS="--xla_cpu_enable_fast_math=false")) == expected
 
 
-def _after_configure(call: str = "mamps.configure_cpu()", **env: str) -> list[str]:
-    code = (
-        "import os, jax, mamps\n"
-        f"{call}\n"
-        "print(repr(os.environ.get('XLA_FLAGS')))\n"
-        "print(jax.config.values['jax_cpu_enable_async_dispatch'])\n"
-    )
-    return _python(code, _environment(**env))
-
-
-@pytest.mark.slow
-def test_configure_cpu_sets_dispatch_and_the_small_loop_threshold_as_told():
-    from mamps import SMALL_LOOP_BYTES
+def test_configure_cpu_settings_from_arguments_and_environment():
+    from mamps import SMALL_LOOP_BYTES, cpu_settings
 
     option = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
-    ours = repr(f"{option}{SMALL_LOOP_BYTES}")
-    assert _after_configure() == [ours, "False"]
-    assert _after_configure(MAMPS_SMALL_LOOP_BYTES="4096") == [repr(f"{option}4096"), "False"]
-    assert _after_configure(MAMPS_SMALL_LOOP_BYTES="0") == ["None", "False"]
-    assert _after_configure(MAMPS_ASYNC_DISPATCH="1") == [ours, "True"]
-    told = "mamps.configure_cpu(small_loop_bytes=0, async_dispatch=True)"
-    assert _after_configure(told) == ["None", "True"]
+    ours = f"{option}{SMALL_LOOP_BYTES}"
+    assert cpu_settings(None, None, {}) == (ours, False)
+    assert cpu_settings(None, None, {"MAMPS_SMALL_LOOP_BYTES": "4096"}) == (f"{option}4096", False)
+    assert cpu_settings(None, None, {"MAMPS_SMALL_LOOP_BYTES": "0"}) == ("", False)
+    assert cpu_settings(None, None, {"MAMPS_ASYNC_DISPATCH": "1"}) == (ours, True)
+    assert cpu_settings(0, True, {"MAMPS_SMALL_LOOP_BYTES": "4096"}) == ("", True)
     mine = "--xla_cpu_enable_fast_math=false"
-    assert _after_configure(XLA_FLAGS=mine)[0] == repr(f"{mine} {option}{SMALL_LOOP_BYTES}")
+    assert cpu_settings(None, None, {"XLA_FLAGS": mine}) == (f"{mine} {ours}", False)
     theirs = "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"
-    assert _after_configure(XLA_FLAGS=theirs) == [repr(theirs), "False"]
-    bad = _after_configure(MAMPS_SMALL_LOOP_BYTES="lots")
-    assert bad[0].startswith("ValueError: MAMPS_SMALL_LOOP_BYTES='lots' is invalid")
-    negative = _after_configure("mamps.configure_cpu(small_loop_bytes=-1)")
-    assert negative[0].startswith("ValueError: small_loop_bytes=-1 must be >= 0")
-    # After the first computation the same settings again are a no-op; others are refused.
-    again = "mamps.configure_cpu(); jax.numpy.ones(2).block_until_ready(); mamps.configure_cpu()"
-    assert _after_configure(again) == [ours, "False"]
-    late = "jax.numpy.ones(2).block_until_ready(); mamps.configure_cpu()"
-    assert _after_configure(late)[0].startswith(
-        "RuntimeError: mamps.configure_cpu() must be called before JAX's first computation"
+    assert cpu_settings(None, None, {"XLA_FLAGS": theirs}) == (theirs, False)
+    with pytest.raises(ValueError, match="MAMPS_SMALL_LOOP_BYTES='lots' is invalid"):
+        cpu_settings(None, None, {"MAMPS_SMALL_LOOP_BYTES": "lots"})
+    with pytest.raises(ValueError, match="small_loop_bytes=-1 must be >= 0"):
+        cpu_settings(-1, None, {})
+    with pytest.raises(ValueError, match="must be an int"):
+        cpu_settings(True, None, {})  # type: ignore[arg-type]
+
+
+def test_configure_cpu_sets_both_before_the_first_computation_and_refuses_after():
+    code = (
+        "import os, jax, mamps\n"
+        "mamps.configure_cpu()\n"
+        "dispatch = jax.config.values['jax_cpu_enable_async_dispatch']\n"
+        "print(repr(os.environ.get('XLA_FLAGS')), dispatch)\n"
+        "jax.numpy.ones(2).block_until_ready()\n"
+        "mamps.configure_cpu()  # the same settings again: nothing to do\n"
+        "try:\n"
+        "    mamps.configure_cpu(async_dispatch=True)\n"
+        "except RuntimeError as e:\n"
+        "    print(e)\n"
     )
+    from mamps import SMALL_LOOP_BYTES
+
+    ours = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+    assert _python(code, _environment()) == [
+        f"{ours!r} False",
+        "mamps.configure_cpu() must be called before JAX's first computation: JAX's CPU "
+        "backend has already started, and it reads these settings when it starts.",
+    ]
 
 
 def test_the_small_loop_threshold_puts_the_shield_loops_in_one_function():

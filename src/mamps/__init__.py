@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import os
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from mamps.cars import CarState, CarWorld
@@ -57,8 +58,33 @@ def configure_cpu(
         ValueError: a threshold that is not a whole number of bytes.
         RuntimeError: JAX has already started its backends with other settings.
     """
+    import jax
+    from jax._src import xla_bridge
+
+    flags, async_dispatch = cpu_settings(small_loop_bytes, async_dispatch, os.environ)
+    current = os.environ.get("XLA_FLAGS", "")
+    wants_dispatch = jax.config.values["jax_cpu_enable_async_dispatch"] != async_dispatch
+    if flags == current and not wants_dispatch:
+        return  # already configured (or the user's XLA_FLAGS choose the loop options)
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "mamps.configure_cpu() must be called before JAX's first computation: JAX's CPU "
+            "backend has already started, and it reads these settings when it starts."
+        )
+    if flags:
+        os.environ["XLA_FLAGS"] = flags
+    jax.config.update("jax_cpu_enable_async_dispatch", async_dispatch)
+
+
+def cpu_settings(
+    small_loop_bytes: int | None, async_dispatch: bool | None, environ: Mapping[str, str]
+) -> tuple[str, bool]:
+    """`configure_cpu`'s settings: (the `XLA_FLAGS` it leaves, whether dispatch is async).
+
+    Pure: reads the defaults from `environ` and changes nothing.
+    """
     if small_loop_bytes is None:
-        text = os.environ.get(SMALL_LOOP_ENV, "").strip() or str(SMALL_LOOP_BYTES)
+        text = environ.get(SMALL_LOOP_ENV, "").strip() or str(SMALL_LOOP_BYTES)
         if not text.isdigit():
             raise ValueError(
                 f"{SMALL_LOOP_ENV}={text!r} is invalid: it must be a whole number of bytes "
@@ -70,25 +96,12 @@ def configure_cpu(
     if small_loop_bytes < 0:
         raise ValueError(f"small_loop_bytes={small_loop_bytes} must be >= 0 (0 keeps XLA's).")
     if async_dispatch is None:
-        async_dispatch = os.environ.get(ASYNC_DISPATCH_ENV, "") not in ("", "0")
-
-    import jax
-    from jax._src import xla_bridge
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    option = f"--xla_backend_extra_options={_SMALL_LOOP_OPTION}={small_loop_bytes}"
-    wants_flag = small_loop_bytes > 0 and "xla_backend_extra_options" not in flags
-    wants_dispatch = jax.config.values["jax_cpu_enable_async_dispatch"] != async_dispatch
-    if not (wants_flag or wants_dispatch):
-        return  # already configured (or the user's XLA_FLAGS choose the loop options)
-    if xla_bridge.backends_are_initialized():
-        raise RuntimeError(
-            "mamps.configure_cpu() must be called before JAX's first computation: JAX's CPU "
-            "backend has already started, and it reads these settings when it starts."
-        )
-    if wants_flag:
-        os.environ["XLA_FLAGS"] = f"{flags} {option}".strip()
-    jax.config.update("jax_cpu_enable_async_dispatch", async_dispatch)
+        async_dispatch = environ.get(ASYNC_DISPATCH_ENV, "") not in ("", "0")
+    flags = environ.get("XLA_FLAGS", "")
+    if small_loop_bytes > 0 and "xla_backend_extra_options" not in flags:
+        option = f"--xla_backend_extra_options={_SMALL_LOOP_OPTION}={small_loop_bytes}"
+        flags = f"{flags} {option}".strip()
+    return flags, bool(async_dispatch)
 
 
 if TYPE_CHECKING:
