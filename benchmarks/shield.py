@@ -26,10 +26,9 @@ they are under synchronous dispatch), then time the benchmark's own states. Chil
 alternate with the defaults `--readme-runs` times; each row is the median of the runs'
 medians.
 
-The shield's fast paths (`CarWorld.backup_step`, the fused backup step, and
-`CarWorld.recovers_within`, the early decision; docs/shield.md) are compared with the same
-world without them (`Plain`: the same decisions, checked here too) on the N=4 states, in this
-process and in the README child.
+The shield's early decision (`CarWorld.recovers_within`; docs/shield.md) is compared with the
+same world without it (`Plain`: the same decisions, checked here too) on the N=4 states, in
+this process and in the README child.
 """
 
 from __future__ import annotations
@@ -61,10 +60,8 @@ WARMUP_STEPS = 20
 
 
 class Plain(CarWorld):
-    """The car world without the shield's optional fast paths: the generic rollout step
-    `step(state, backup(state))` and no early decision (the reference for their speed-up)."""
+    """The car world without the shield's early decision (the reference for its speed-up)."""
 
-    backup_step = None
     recovers_within = None
 
 

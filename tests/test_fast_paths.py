@@ -1,12 +1,11 @@
 """The shield's fast paths decide exactly as the plain rollout.
 
-Three speed-ups of a swerve rollout step (docs/benchmarks.md): the swerve's nearest
-object by one variadic reduction (`mamps.cars.backups.swerve_steer`, N + M <= 16), the fused
-`CarWorld.backup_step` and the early decision `CarWorld.recovers_within`. Each must leave every
-decision (use_learned, recoverable, certified, iterations, actions) the same bit for bit.
-`Plain` below is the car world without them: the swerve by min-reductions (the formulation
-`swerve_steer` takes beyond 16 neighbours), `step(state, backup(state))`, and no early
-decision.
+Two speed-ups of the shield's backup rollouts (docs/benchmarks.md): the swerve's nearest
+object by one variadic reduction (`mamps.cars.backups.swerve_steer`, N + M <= 16) and the
+early decision `CarWorld.recovers_within`. Each must leave every decision (use_learned,
+recoverable, certified, iterations, actions) the same bit for bit. `Plain` below is the car
+world without them: the swerve by min-reductions (the formulation `swerve_steer` takes
+beyond 16 neighbours) and no early decision.
 """
 
 from __future__ import annotations
@@ -59,7 +58,6 @@ PLAIN_BACKUPS = {"brake": Brake(), "swerve": PlainSwerve(), "committed": PlainCo
 class Plain(CarWorld):
     """The car world with the shield's fast paths taken out (same dynamics and safety)."""
 
-    backup_step = None
     recovers_within = None
 
     @property
@@ -257,28 +255,6 @@ def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
     assert np.isfinite(np.asarray(grad)).all()
 
 
-# ----------------------------------------------------------------------------- backup_step
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("backup", ["swerve", "committed", "brake"])
-def test_backup_step_is_step_of_the_backup_bit_for_bit(backup: str) -> None:
-    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
-    states, _ = crowded_states(world, 2000, seed=5)
-    odd = states.agents.at[:7, 0, 3].set(jnp.array([np.nan, np.inf, 9000.0, -9000.0, 0, 1, 2]))
-    odd = odd.at[7:10, 1, 2].set(jnp.array([np.nan, 5.0, -1.0]))
-    states = _swap(states, odd)
-    fused = jax.jit(jax.vmap(world.backup_step))(states)
-    want = jax.jit(jax.vmap(lambda s: world.step(s, world.backup(s))))(states)
-    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(want), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # one state at a time (lax.map), as the batch-1 shield runs it: backup_step's sin and cos
-    # then branch on the headings (in range or not, NaN) instead of selecting
-    single = jax.jit(lambda s: jax.lax.map(world.backup_step, s))(first_of(states, 64))
-    for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(first_of(want, 64)), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
 def first_of(tree: object, n: int) -> object:
     return jax.tree.map(lambda x: x[:n], tree)
 
@@ -427,10 +403,6 @@ def test_check_system_compares_the_fast_paths(backup: str) -> None:
         def recovers_within(self, state: CarState, steps: jax.Array) -> jax.Array:
             return jnp.ones(self.n_agents, bool)  # claims everyone
 
-        def backup_step(self, state: CarState) -> CarState:
-            return self.step(state, jnp.zeros((self.n_agents, 2)))
-
     wrong = Wrong(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="backup_step differs") as err:
+    with pytest.raises(ValueError, match="recovers_within decides otherwise"):
         check_system(wrong, states)
-    assert "recovers_within decides otherwise" in str(err.value)

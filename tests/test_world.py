@@ -410,30 +410,6 @@ def test_fast_sincos_is_float32_accurate() -> None:
     assert np.max(np.abs(c - np.cos(x.astype(np.float64)))) <= 8e-8
 
 
-def test_branching_sincos_gives_the_steps_values() -> None:
-    # `_sincos_branching` (the shield's rollouts) skips XLA's sin and cos (one lax.cond) when
-    # every element is in range; its values must be `_sincos`'s (both computed, then
-    # selected), on either branch, jitted or not, under vmap (a batched predicate), at the
-    # limit and for NaN and infinities.
-    from mamps.cars import SINCOS_LIMIT, _sincos, _sincos_branching
-
-    far = np.float32(SINCOS_LIMIT)
-    inside = np.random.default_rng(5).uniform(-far, far, 64).astype(np.float32)
-    inside[:4] = [far, -far, 0.0, -0.0]
-    edge = np.array([np.nextafter(far, np.inf), 1e4, np.nan, np.inf, -np.inf], np.float32)
-    mixed = inside.copy()
-    mixed[10:15] = edge
-    for x in (inside, mixed, edge):
-        want = [np.asarray(a) for a in jax.jit(_sincos)(jnp.asarray(x))]
-        for fn in (_sincos_branching, jax.jit(_sincos_branching)):
-            for got, ref in zip(fn(jnp.asarray(x)), want, strict=True):
-                np.testing.assert_array_equal(np.asarray(got), ref)
-        rows = jnp.asarray(x).reshape(-1, 1) if x.size % 8 else jnp.asarray(x).reshape(8, -1)
-        batched = jax.jit(jax.vmap(_sincos_branching))(rows)
-        for got, ref in zip(batched, want, strict=True):
-            np.testing.assert_array_equal(np.asarray(got).ravel(), ref)
-
-
 @pytest.mark.slow
 def test_step_values_do_not_depend_on_batching() -> None:
     # The step branches on whole batches (polynomial sin/cos only when every heading is
@@ -778,7 +754,7 @@ def test_the_committed_backup_holds_a_full_lock_steering_and_else_swerves() -> N
     moving = eqx.tree_at(lambda s: s.agents, one, one.agents.at[:, 2].set(world.max_speed))
 
     def body(s: CarState, _: None) -> tuple[CarState, jax.Array]:
-        return world.backup_step(s), world.backup(s)[:, 1]
+        return world.step(s, world.backup(s)), world.backup(s)[:, 1]
 
     steers = np.asarray(jax.lax.scan(body, moving, None, length=world.recovery_horizon)[1])
     for car in range(world.n_agents):

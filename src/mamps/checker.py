@@ -18,7 +18,7 @@ import numpy as np
 from jax import Array
 
 from mamps.shield import backup_rollout, check_configuration, configuration_check, resolve_horizon
-from mamps.system import MultiAgentSystem, State, backup_step, step_checks
+from mamps.system import MultiAgentSystem, State, step_checks
 
 
 def check_system(
@@ -35,7 +35,6 @@ def check_system(
     - the stable set lies in the safe set: `stable(x) <= safe(x)`;
     - a safe step ends safe: `safe_step(x, x') <= safe(x')` on the backup's step;
     - `step_checks`, if defined, equals `(safe_step, safe_step & stable(next))`;
-    - `backup_step`, if defined, equals `step(x, backup(x))` leaf for leaf, bit for bit;
     - `recovers_within`, if defined, changes no decision of the backup rollout from x;
     - `recovery_check`, if defined, decides as the generic rollout where it says it is
       complete (checked for the all-backup configuration and for the one that keeps the
@@ -112,13 +111,6 @@ def check_system(
         fused_ok, fused_stable = step_checks(system, x, nxt)
         end = backup_rollout(system, x, safe, safe & stable, horizon, early=False)
         sooner = backup_rollout(system, x, safe, safe & stable, horizon)
-        fused = backup_step(system, x)
-        fused_differs = jnp.zeros(n, bool)
-        for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(nxt), strict=True):
-            per_agent = jnp.shape(a)[:1] == (n,)
-            differs = (a != b) & ~(jnp.isnan(a) & jnp.isnan(b)) if a.dtype.kind == "f" else a != b
-            differs = jnp.any(differs.reshape(n, -1), axis=1) if per_agent else jnp.any(differs)
-            fused_differs = fused_differs | differs
         all_stable = jnp.all(stable)
         finite = jnp.all(jnp.isfinite(actions), axis=-1)
         generic = check_configuration(
@@ -132,7 +124,6 @@ def check_system(
             "step_checks differs from (safe_step, safe_step & stable(next))": (fused_ok != ok)
             | (fused_stable != (ok & system.stable(nxt))),
             "non-finite backup action": ~finite,
-            "backup_step differs from step(state, backup(state))": fused_differs,
             "the rollout with recovers_within decides otherwise than without": sooner.recoverable
             != end.recoverable,
             "recovery_check differs from the generic rollout": jnp.any(

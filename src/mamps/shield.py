@@ -31,7 +31,6 @@ from jax import Array
 from mamps.system import (
     MultiAgentSystem,
     State,
-    backup_step,
     has_early_decision,
     recovers_within,
     recovery_check,
@@ -123,7 +122,7 @@ def backup_rollout(
         return (r.t + 1 < horizon) & jnp.any(r.safe & ~r.recoverable)
 
     def body(r: _Rollout) -> _Rollout:
-        nxt = backup_step(system, r.state)
+        nxt = system.step(r.state, system.backup(r.state))
         ok, ok_stable = step_checks(system, r.state, nxt)
         safe = r.safe & ok
         recoverable = r.recoverable | (r.safe & ok_stable)

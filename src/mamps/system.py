@@ -24,7 +24,7 @@ class MultiAgentSystem(Protocol):
     agent axis first.
 
     The optional methods below are found by name; the functions at the end of this module
-    (`step_checks`, `backup_step`, `recovers_within`, `recovery_check`) are their one
+    (`step_checks`, `recovers_within`, `recovery_check`) are their one
     lookup, each with the plain protocol's computation as its default.
 
     Optional: a system may also define `step_checks(state, next_state) -> (ok, ok_stable)`
@@ -40,10 +40,6 @@ class MultiAgentSystem(Protocol):
     where `complete` (a bool array) holds, and its generic rollout elsewhere; returning None
     means "no fast check here". The car world's broad phase (`mamps.cars.broad_phase`) is one;
     `check_system` compares it with the generic rollout.
-
-    Optional: `backup_step(state) -> next_state`, exactly `step(state, backup(state))`
-    computed more cheaply (every step of a backup rollout is one); the shield calls it through
-    `backup_step` below.
 
     Optional: `recovers_within(state, steps) -> bool[N]`, an early decision for the backup
     rollout. True for agent i only where, from `state` on, the backup keeps agent i safe on
@@ -111,14 +107,6 @@ def step_checks(system: MultiAgentSystem, state: State, next_state: State) -> tu
         return ok, ok_stable
     ok = system.safe_step(state, next_state)
     return ok, ok & system.stable(next_state)
-
-
-def backup_step(system: MultiAgentSystem, state: State) -> State:
-    """`system.step(state, system.backup(state))`, by the system's `backup_step` if it has one."""
-    fused = getattr(system, "backup_step", None)
-    if fused is not None:
-        return fused(state)
-    return system.step(state, system.backup(state))
 
 
 def has_early_decision(system: MultiAgentSystem) -> bool:

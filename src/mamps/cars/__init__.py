@@ -30,7 +30,6 @@ from mamps.cars.robust import SLIP_ROUNDING
 from mamps.cars.state import F32, CarState
 from mamps.cars.trig import SINCOS_LIMIT
 from mamps.cars.trig import sincos as _sincos  # noqa: F401  (for the tests)
-from mamps.cars.trig import sincos_branching as _sincos_branching  # noqa: F401  (for the tests)
 from mamps.cars.trig import sincos_poly as _sincos_poly  # noqa: F401  (for the tests)
 from mamps.cars.trig import tan_quarter_pi as _tan_quarter_pi  # noqa: F401  (for the tests)
 from mamps.cars.world import PLACEMENT_DENSITY, PLACEMENT_TRIES, CarWorld

@@ -13,7 +13,7 @@ import numpy as np
 from jax import Array
 
 from mamps.cars.state import F32, CarState
-from mamps.cars.trig import sincos_branching
+from mamps.cars.trig import sincos
 from mamps.geometry import pairwise
 
 if TYPE_CHECKING:
@@ -53,14 +53,13 @@ def in_car_frames(
 
     dx, dy: j's centre relative to car i's (exactly j - i) in the world frame; ahead and
     left: the same in car i's own frame (forward, leftward); mask: j is another car or an
-    obstacle. The geometry of the swerve's steering and of `robust.swerve_determined`. The
-    heading's sin and cos by `sincos_branching` (`sincos`'s values).
+    obstacle. The geometry of the swerve's steering and of `robust.swerve_determined`.
     """
     _, mask = clearances(world)
     p, th = state.positions, state.headings
     qx, qy = pairwise(p, jnp.concatenate([p, state.obstacles]))  # (N, N + M): i - j
     dx, dy = -qx, -qy
-    sin, cos = (a[:, None] for a in sincos_branching(th))
+    sin, cos = (a[:, None] for a in sincos(th))
     return mask, dx, dy, cos * dx + sin * dy, -sin * dx + cos * dy
 
 

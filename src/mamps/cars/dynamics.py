@@ -1,8 +1,7 @@
 """The car world's one dynamics: the Euler step of the kinematic bicycle, in float32.
 
 `step` is what the environment, the shield's look-ahead, the trainer and the evaluation all
-run; `backup_step` is the same step under the backup, for the shield's rollouts; `euler` is
-the step's formula, which the broad phase runs on whole trajectories.
+run; `euler` is the step's formula, which the broad phase runs on whole trajectories.
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ import functools
 import math
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -67,31 +65,6 @@ def step(
     )
 
 
-def backup_step(world: CarWorld, state: CarState) -> CarState:
-    """`step(state, backup(state))` for the shield's rollouts, the same state bit for bit.
-
-    The backup's actions are finite and within the action limits, so `step`'s sanitising
-    and clipping leave them as they are; this skips them (two of the dozen kernels of a
-    rollout step at N = 4). With a disturbance it is `step` itself. The Euler step takes
-    its sin and cos from `sincos_branching`, as the swerve's steering does, which leaves
-    out XLA's (same values; XLA's take 12 us of a 70 us batch-1 decision in the README
-    loop).
-    """
-    actions = world.backup(state)
-    if world.disturbance > 0:
-        return world.step(state, actions)
-    agents = integrate(
-        world, state.agents, actions[:, 0], actions[:, 1], sincos=trig.sincos_branching
-    )
-    valid = jnp.zeros(world.n_agents, bool)
-    state = eqx.tree_at(
-        lambda s: (s.agents, s.t, s.invalid_action), state, (agents, state.t + 1, valid)
-    )
-    if world.backup_object.memory:
-        state = eqx.tree_at(lambda s: s.steer, state, actions[:, 1])
-    return state
-
-
 def euler(world: CarWorld, agents: Array, accel: Array, steer: Array, sincos: SinCos) -> Array:
     """The Euler step's formula over any leading axes, with `sincos` for the heading."""
     x, y, v, theta = (agents[..., i] for i in range(4))
@@ -115,8 +88,7 @@ def integrate(
 
     The values are always those of `sincos`, elementwise: Cephes' polynomials while
     |theta| <= SINCOS_LIMIT, XLA's sin and cos beyond. Unbatched and in small batches both
-    are computed and selected, unless `sincos` is `sincos_branching` (the shield's
-    rollouts: one `lax.cond` skips XLA's when every heading is in range); under a `vmap` of
+    are computed and selected; under a `vmap` of
     COND_MIN_AGENTS agents or more one `lax.cond` over the whole batch skips XLA's sin and
     cos when every heading is in range (always, in practice: a car turning as hard as it
     can takes over 10,000 steps to wind up 8192 rad), and XLA fuses the step into one

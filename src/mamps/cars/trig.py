@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -87,17 +86,3 @@ def sincos(x: Array) -> tuple[Array, Array]:
     s, c = sincos_poly(x)
     ok = jnp.abs(x) <= SINCOS_LIMIT
     return jnp.where(ok, s, jnp.sin(x)), jnp.where(ok, c, jnp.cos(x))
-
-
-def sincos_branching(x: Array) -> tuple[Array, Array]:
-    """`sincos`'s values, skipping XLA's sin and cos (one `lax.cond`) when all x are in range.
-
-    XLA's CPU sin and cos call libm's `sincosf` element by element: in the shield's rollouts
-    (`CarWorld.backup_step`, where the swerve's steering and the Euler step share one sin and
-    cos) that is 7% of a batch-1 MAMPS decision (perf), and skipping it brings the README
-    loop to 57 us per call against 70. The swerve's steering and `backup_step` use it; the
-    world's `step` keeps `sincos`: in a batch-1 scan of the step alone the branch makes it
-    slower. Under a `vmap` that batches x the cond is `sincos`'s select again.
-    """
-    in_range = jnp.all(jnp.abs(x) <= SINCOS_LIMIT)
-    return jax.lax.cond(in_range, sincos_poly, sincos, x)

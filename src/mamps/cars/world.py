@@ -240,10 +240,6 @@ class CarWorld:
         """
         return self.backup_object.actions(self, state)
 
-    def backup_step(self, state: CarState) -> CarState:
-        """`step(state, backup(state))` for the shield's rollouts, the same state bit for bit."""
-        return dynamics.backup_step(self, state)
-
     def recovers_within(self, state: CarState, steps: Array) -> Array:
         """bool[N]: the backup is sure to stop car i safely within `steps` steps from `state`.
 
