@@ -463,3 +463,6 @@ def test_evaluate_episodes_scores_the_episodes_it_runs_and_compiles_them_once():
             evaluate_episodes(world, "goal", "none", **bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown"):
         evaluate_episodes(world, "goal", "bogus", episodes=1)
+    slipping = CarWorld(n_agents=2, n_obstacles=1, disturbance=0.1)
+    with pytest.raises(ValueError, match="pass disturb="):  # its step would predict, not simulate
+        evaluate_episodes(slipping, "goal", "none", episodes=1)

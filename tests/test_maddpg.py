@@ -503,10 +503,10 @@ def test_short_training_improves_return(tmp_path):
     )
     evaluate = make_evaluator(world)
     keys = eval_keys(123, 64)
-    before = evaluate(init_state(world, cfg).nets.actors, keys).mean_return
+    before = evaluate(init_state(world, cfg).nets.actors, keys).metrics["mean_return"]
     state = train(world, cfg, tmp_path / "learn", progress=False)
-    after = evaluate(state.nets.actors, keys)
-    assert after.mean_return > before + 50, (before, after.mean_return)
+    after = evaluate(state.nets.actors, keys).metrics["mean_return"]
+    assert after > before + 50, (before, after)
 
 
 def test_metrics_counters_are_written_as_exact_integers():

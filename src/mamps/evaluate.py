@@ -75,6 +75,7 @@ def evaluate_episodes(
         keys = episode_keys(seed, episodes)
     if steps is not None:
         _check_count("steps", steps)
+    check_disturbance(world, disturb)
     if isinstance(shield, str):
         shield = make_shield(world, shield)
     if isinstance(policy, str):
@@ -82,6 +83,18 @@ def evaluate_episodes(
     run = run_episodes(world, policy, shield, keys, steps, disturb)
     rows = episode_rows(run)
     return Evaluation(metrics=summarize(rows), rows=rows, episodes=run)
+
+
+def check_disturbance(world: CarWorld, disturb: Disturb | None) -> None:
+    """Refuse a disturbed world without slips, and slips in an exact world.
+
+    A disturbed world's step without slips predicts (its `slip` grows), it does not simulate.
+    """
+    if (world.disturbance > 0) != (disturb is not None):
+        raise ValueError(
+            f"this world's disturbance is {world.disturbance}: pass disturb= (the slips, "
+            "`mamps.disturbances.make_disturbance(world, mode)`) exactly when it is > 0."
+        )
 
 
 def _check_count(name: str, value: object) -> None:

@@ -11,6 +11,7 @@ from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
 from mamps.episode import Actor, Outcomes, outcomes, run_episodes
+from mamps.evaluate import check_disturbance
 from mamps.maddpg.train import EVAL_STREAM
 
 EvalResult = Outcomes
@@ -33,18 +34,6 @@ def evaluate_policy(
     between samples either). An actor that is a pytree of its weights (`eqx.Partial(act,
     actors, world)`) reuses the compiled program for new weights.
     """
-    _check_disturb(world, disturb)
+    check_disturbance(world, disturb)
     episodes = run_episodes(world, observation_policy(world, policy), shield, keys, None, disturb)
     return outcomes(episodes)
-
-
-def _check_disturb(world: CarWorld, disturb: Disturb | None) -> None:
-    """Refuse a disturbed world without slips, and slips in an exact world.
-
-    A disturbed world's step without slips predicts (its `slip` grows), it does not simulate.
-    """
-    if (world.disturbance > 0) != (disturb is not None):
-        raise ValueError(
-            f"this world's disturbance is {world.disturbance}: pass disturb= (the slips, "
-            "`mamps.disturbances.make_disturbance(world, mode)`) exactly when it is > 0."
-        )

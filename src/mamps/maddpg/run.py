@@ -26,11 +26,13 @@ import jax
 import numpy as np
 from jax import Array
 
+from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
+from mamps.evaluate import Evaluation, evaluate_episodes
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
-from mamps.maddpg.evaluation import EvalResult, eval_keys, evaluate_policy
+from mamps.maddpg.evaluation import eval_keys
 from mamps.maddpg.networks import act
 from mamps.maddpg.policy import save_policy
 from mamps.maddpg.train import (
@@ -74,18 +76,18 @@ LOG_EVERY = 10_000
 
 def make_evaluator(
     world: CarWorld, shield: Any = None, disturb: Disturb | None = None
-) -> Callable[[eqx.nn.MLP, Array], EvalResult]:
-    """A jitted `(actors, keys) -> EvalResult` over held-out episodes, under `shield`.
+) -> Callable[[eqx.nn.MLP, Array], Evaluation]:
+    """`(actors, keys) -> Evaluation` of held-out episodes under `shield` (`evaluate_episodes`).
 
     `train` passes the run's own shield (`training_shield`) and slips (`disturb`, in a
     disturbed world), so a run trained under a shield is evaluated, and its best policy
     chosen, under that shield and those slips.
     """
 
-    def evaluate(actors: eqx.nn.MLP, keys: Array) -> EvalResult:
+    def evaluate(actors: eqx.nn.MLP, keys: Array) -> Evaluation:
         # a pytree of the weights: every evaluation of the run reuses one compiled program
-        actor = eqx.Partial(act, actors, world)
-        return evaluate_policy(world, actor, keys, shield, disturb)
+        policy = observation_policy(world, eqx.Partial(act, actors, world))
+        return evaluate_episodes(world, policy, shield, keys=keys, disturb=disturb)
 
     return evaluate
 
@@ -323,17 +325,18 @@ def train(
                     **window.summary(),
                 }
                 if steps >= next_eval or last:
-                    result = evaluate(state.nets.actors, keys)
+                    result = evaluate(state.nets.actors, keys).metrics
                     row.update(
-                        eval_pr_goal=result.pr_goal,
-                        eval_pr_safe=result.pr_safe,
-                        eval_return=result.mean_return,
-                        eval_intervention=result.intervention_rate,
-                        eval_pr_stuck=result.pr_stuck,
+                        eval_pr_goal=result["pr_goal"],
+                        eval_pr_safe=result["pr_safe"],
+                        eval_return=result["mean_return"],
+                        eval_intervention=result["backup_fraction"],
+                        eval_pr_stuck=result["pr_stuck"],
                     )
-                    postfix.update(goal=f"{result.pr_goal:.2f}", safe=f"{result.pr_safe:.2f}")
-                    if float(result.pr_goal) > log.best:
-                        log.best = float(result.pr_goal)
+                    goal, safe = result["pr_goal"], result["pr_safe"]
+                    postfix.update(goal=f"{goal:.2f}", safe=f"{safe:.2f}")
+                    if float(goal) > log.best:
+                        log.best = float(goal)
                         save_policy(
                             out / BEST, state.nets.actors, _header(world, cfg, state, "policy")
                         )
