@@ -36,38 +36,25 @@ import jax.numpy as jnp
 import numpy as np
 
 import mamps
-from mamps import CarState, CarWorld, Shield
+from mamps import CarWorld, Shield
 from mamps.baselines import goal_policy
-from mamps.cars import backups, clearances, trig
+from mamps.cars import trig
 from mamps.episode import episode_fn, episode_keys
 
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))
 from scale import mid_episode_states as scale_states  # noqa: E402
 from scale import scale_world  # noqa: E402
 from shield import mid_episode_states  # noqa: E402
+from test_fast_paths import PlainSwerve  # noqa: E402
 
 VARIANTS = ("library", "-reduction", "-polynomials", "-early")
-
-
-class MinReductionSwerve(backups.Swerve):
-    """The swerve's steering by min-reductions, whatever the number of neighbours."""
-
-    def steer(self, world: CarWorld, state: CarState) -> jax.Array:
-        mask, dx, dy, ahead, left = clearances.in_car_frames(world, state)
-        candidate = mask & (ahead > 0)
-        dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
-        index = jnp.arange(dist_sq.shape[1], dtype=jnp.int32)[None]
-        at_min = dist_sq == jnp.min(dist_sq, axis=1, keepdims=True)
-        nearest = jnp.min(jnp.where(at_min, index, dist_sq.shape[1]), axis=1, keepdims=True)
-        side = jnp.sum(jnp.where(index == nearest, left, jnp.float32(0)), axis=1)
-        away = jnp.where(side > 0, -jnp.float32(world.max_steer), jnp.float32(world.max_steer))
-        return jnp.where(jnp.any(candidate, axis=1), away, jnp.float32(0))
 
 
 class MinReductionWorld(CarWorld):
     @property
     def backup_object(self) -> Any:
-        return MinReductionSwerve()
+        return PlainSwerve()  # tests/test_fast_paths.py: the same steering by min-reductions
 
 
 class NoEarlyWorld(CarWorld):
