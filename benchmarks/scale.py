@@ -155,7 +155,7 @@ def plot(rows: list[dict], path: Path) -> None:
         pts = [(r["n"], r["median_ms"]) for r in rows if r["path"] == name]
         if pts:
             ax.loglog(*zip(*pts, strict=True), "o-", label=name)
-    ax.axhline(25, color="grey", lw=0.8, ls=":")
+    ax.axhline(25, color="grey", lw=0.8, ls=":", label="25 ms control period")
     ax.set_xlabel("agents N (M = N obstacles, 4A4O density)")
     ax.set_ylabel("median MAMPS decision (ms, batch 1)")
     ax.legend()

@@ -182,7 +182,7 @@ def test_a_shield_assuming_less_than_the_world_lets_a_car_crash():
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("robust_states")
-def test_zero_disturbance_is_todays_world(moving_states):
+def test_zero_disturbance_is_the_exact_world(moving_states):
     """D = 0: slips in a state are ignored and given slips are scaled to nothing, so the
     steps, the safety checks and the shield's decisions are those of the exact world."""
     world = CarWorld(n_agents=4, n_obstacles=4)

@@ -51,7 +51,7 @@ def _digest(state) -> str:
 
 
 @pytest.mark.slow
-def test_unshielded_training_is_bit_for_bit_what_it_was():
+def test_unshielded_training_gives_the_golden_digest():
     world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=5)
     cfg = TrainConfig(**GOLDEN)
     state, iteration = init_state(world, cfg), make_iteration(world, cfg)
