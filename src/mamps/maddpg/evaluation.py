@@ -14,9 +14,6 @@ from mamps.episode import Actor, Outcomes, outcomes, run_episodes
 from mamps.evaluate import check_disturbance
 from mamps.maddpg.train import EVAL_STREAM
 
-EvalResult = Outcomes
-"""Per-agent-episode outcomes of a batch of evaluation episodes (`mamps.episode.Outcomes`)."""
-
 
 def eval_keys(seed: int, episodes: int) -> Array:
     """Held-out episode keys: a stream that training never draws from."""
