@@ -169,6 +169,7 @@ def evaluate_setting(
             "agents": world.n_agents,
             "obstacles": world.n_obstacles,
             "arena_half_width": world.arena_half_width,
+            "episode_steps": world.episode_steps,
             "safety": world.safety,
             "margin": world.margin,
             "policy": policy_name,
@@ -247,8 +248,8 @@ def write_trajectories(
 ) -> Path:
     """Write one method's episodes as an .npz (positions, speeds, headings, actions, ...).
 
-    The file also names the method, the policy, the shield's backup and the disturbance
-    columns of `disturbance_fields` (`shield_world` defaults to `world`).
+    The file also names the method, the policy, the shield's backup, the episode length and
+    the disturbance columns of `disturbance_fields` (`shield_world` defaults to `world`).
     """
     shield_world = world if shield_world is None else shield_world
     extra = disturbance_fields(world, shield_world, disturbance_mode)
@@ -267,6 +268,7 @@ def write_trajectories(
         "robot_radius": np.asarray(world.robot_radius),
         "obstacle_radius": np.asarray(world.obstacle_radius),
         "dt": np.asarray(world.dt),
+        "episode_steps": np.asarray(world.episode_steps),
     }
     arrays.update({name: np.asarray(value) for name, value in extra.items()})
     # numpy's stubs read a **dict of arrays as the bool allow_pickle argument
@@ -374,7 +376,7 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
 
     `maddpg-shielded` runs in the world its shipped checkpoint was trained in (its backup).
     The flags a policy reads (the setting, the arena) must agree with its checkpoint; the
-    others (backup, safety check, margin) apply to any policy.
+    others (backup, safety check, margin, episode length) apply to any policy.
     """
     from mamps.maddpg.checkpoint import read_header
     from mamps.maddpg.policy import shipped_policy_path, shipped_world

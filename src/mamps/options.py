@@ -20,6 +20,7 @@ WORLD_FLAGS: dict[str, str] = {
     "n_agents": "--agents",
     "n_obstacles": "--obstacles",
     "arena_half_width": "--arena-half-width",
+    "episode_steps": "--episode-steps",
     "safety": "--safety",
     "margin": "--margin",
     "backup_policy": "--backup",
@@ -38,13 +39,15 @@ def _default(name: str) -> Any:
 
 @dataclasses.dataclass(frozen=True)
 class WorldFlags:
-    """The world's size and safety check, and the shields' backup.
+    """The world's size, episode length and safety check, and the shields' backup.
 
     Unset, each is the world's default, or for a trained policy its checkpoint's.
     """
 
     arena_half_width: Annotated[float | None, _default("arena_half_width")] = None
     """Objects are placed in [-w, w]^2 (the paper's w is 1); more of them need a larger w."""
+    episode_steps: Annotated[int | None, _default("episode_steps")] = None
+    """Steps per episode (of dt = 0.025 s each): the episodes trained on and evaluated end here."""
     safety: Annotated[Literal["swept", "sampled"] | None, _default("safety")] = None
     """The safety check: "swept" (no contact between samples either) or "sampled" (the paper's)."""
     margin: Annotated[float | None, _default("margin")] = None
@@ -58,6 +61,7 @@ class WorldFlags:
         """The `CarWorld` fields these flags set (the unset ones left out)."""
         values = {
             "arena_half_width": self.arena_half_width,
+            "episode_steps": self.episode_steps,
             "safety": self.safety,
             "margin": self.margin,
             "backup_policy": self.backup,

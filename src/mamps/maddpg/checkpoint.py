@@ -143,10 +143,11 @@ POLICY_FREE_FIELDS = (
     "broad_phase",
     "pair_capacity",
     "disturbance",
+    "episode_steps",
 )
 """World fields that a policy never reads (its observations do not depend on them): the
 shield's backup and its parameters, the safety check and its margin, how the shield computes
-its checks, and the disturbance bound.
+its checks, the disturbance bound and the episode length.
 A policy may be evaluated in a world that differs in them; a resumed training run may not."""
 
 
