@@ -18,6 +18,8 @@ from jax import Array
 from mamps.cars import robust
 from mamps.cars.clearances import in_car_frames
 from mamps.cars.state import F32, CarState
+from mamps.cars.trig import sincos
+from mamps.geometry import sweep_pairs
 
 if TYPE_CHECKING:
     from mamps.cars.world import CarWorld
@@ -47,6 +49,15 @@ class Backup(Protocol):
 
     def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
         """Upper bounds (N,) on the path length and on the steps to rest from `speeds`."""
+        ...
+
+    def next_memory(
+        self, world: CarWorld, state: CarState, accel: Array, steer: Array
+    ) -> Array | None:
+        """`CarState.steer` after a step from `state` that executed (`accel`, `steer`) (N,).
+
+        None where the backup keeps no memory (`memory` False).
+        """
         ...
 
     def trusted(self, world: CarWorld, state: CarState) -> Array | None:
@@ -124,6 +135,12 @@ class Brake:
         """`stopping_bounds` of full braking."""
         return stopping_bounds(world, speeds, *self.braking_profile(world))
 
+    def next_memory(
+        self, world: CarWorld, state: CarState, accel: Array, steer: Array
+    ) -> Array | None:
+        """No memory: the state's (None)."""
+        return state.steer
+
     def trusted(self, world: CarWorld, state: CarState) -> Array | None:
         """None: braking straight does not read the positions."""
         return None
@@ -162,6 +179,12 @@ class Swerve:
         """`stopping_bounds` of its slowest profile, whatever it steers."""
         return stopping_bounds(world, speeds, *self.braking_profile(world))
 
+    def next_memory(
+        self, world: CarWorld, state: CarState, accel: Array, steer: Array
+    ) -> Array | None:
+        """No memory: the state's (None)."""
+        return state.steer
+
     def trusted(self, world: CarWorld, state: CarState) -> Array:
         """Its steering is determined within the slips, or the car is clear whatever it steers."""
         return robust.swerve_determined(world, state) | robust.clear_whatever_it_steers(
@@ -184,27 +207,95 @@ class Committed(Swerve):
         steer = super().steer(world, state)
         return jnp.where(committed(world, state), steering_memory(state), steer)
 
+    def next_memory(self, world: CarWorld, state: CarState, accel: Array, steer: Array) -> Array:
+        """The executed steering where the step executed this backup's action, else 0."""
+        return jnp.where(executed_backup(world, state, accel, steer), steer, F32(0))
+
     def trusted(self, world: CarWorld, state: CarState) -> Array:
         """The swerve's rule, or the steering is the memory's."""
         return super().trusted(world, state) | committed(world, state)
 
 
-BACKUPS: dict[str, Backup] = {"brake": Brake(), "swerve": Swerve(), "committed": Committed()}
+class Planned:
+    """Steer as planned before the step, hold it to rest: the swerve whose rollouts are per car.
+
+    Each step of the world writes every car's plan into the state (`CarState.steer`): a car
+    that executed the learned action (anything but this backup's action at the state
+    before the step) plans from that state, before anyone moves: full lock away from the
+    nearest robot or obstacle centre ahead of it within `CarWorld.plan_radius` (the
+    swerve's rule with a cut-off), 0 (straight) when nothing is ahead that close; a car
+    that executed the backup's action keeps its plan. The backup steers the plan and
+    brakes as the swerve does (gently at or below `swerve_slow_speed` while it steers).
+
+    So the backup's action of car i is a function of car i's own speed and memory, and its
+    rollout from the next state, which holds the plan all the way, depends on the car
+    alone: its path is fixed by the state before the step and its own first action, which
+    is what the exact broad phase needs (`per_car`). Theorem 1 holds as for any backup: the
+    backup is a function of the state (the memory included), and the shield's rollout from
+    the next state is exactly what executing the backup from there does, because executing
+    it keeps the plan that the rollout holds.
+    """
+
+    memory = True
+    per_car = True
+
+    def plan(self, world: CarWorld, state: CarState) -> Array:
+        """(N,) each car's plan from `state`: -max_steer, 0 or +max_steer (`planned_steer`)."""
+        return planned_steer(world, state)
+
+    def actions(self, world: CarWorld, state: CarState) -> Array:
+        """The plan's steering, braking as the swerve does."""
+        steer = steering_memory(state)
+        gentle = (steer != 0) & (state.speeds <= F32(world.swerve_slow_speed))
+        decel = F32(world.max_accel * world.swerve_decel_fraction)
+        accel = jnp.where(gentle, -decel, -F32(world.max_accel))
+        return jnp.stack([accel, steer], axis=-1)
+
+    def braking_profile(self, world: CarWorld) -> tuple[float, float]:
+        """The swerve's: (`swerve_slow_speed`, `swerve_decel_fraction`)."""
+        return world.swerve_slow_speed, world.swerve_decel_fraction
+
+    def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
+        """`stopping_bounds` of its slowest profile, whatever it steers."""
+        return stopping_bounds(world, speeds, *self.braking_profile(world))
+
+    def next_memory(self, world: CarWorld, state: CarState, accel: Array, steer: Array) -> Array:
+        """The plan kept where the step executed this backup's action, else `plan(state)`."""
+        held = executed_backup(world, state, accel, steer)
+        return jnp.where(held, steering_memory(state), self.plan(world, state))
+
+    def trusted(self, world: CarWorld, state: CarState) -> None:
+        """None: its actions read each car's speed and plan, never the positions."""
+        return None
+
+
+BACKUPS: dict[str, Backup] = {
+    "brake": Brake(),
+    "swerve": Swerve(),
+    "committed": Committed(),
+    "planned": Planned(),
+}
 """The backup of each `CarWorld.backup_policy` name."""
-BackupName = Literal["brake", "swerve", "committed"]
+BackupName = Literal["brake", "swerve", "committed", "planned"]
 BACKUP_POLICIES: tuple[str, ...] = tuple(BACKUPS)
 """The car world's backup policies by name (see `CarWorld.backup_policy`)."""
 
 
 def steering_memory(state: CarState) -> Array:
-    """`state.steer`, which a committed world's backup needs (a clear error if absent)."""
+    """`state.steer`, which a backup with a memory needs (a clear error if absent)."""
     if state.steer is None:
         raise ValueError(
-            'backup_policy="committed" reads each car\'s last steering from '
+            'backup_policy="committed" and "planned" read each car\'s steering memory from '
             "CarState.steer, and this state has none: make states with this world's "
             "reset or make_state, or pass steer= (zeros for a start) to CarState."
         )
     return jnp.asarray(state.steer, F32)
+
+
+def executed_backup(world: CarWorld, state: CarState, accel: Array, steer: Array) -> Array:
+    """bool[N]: the (clipped) action a step from `state` executed is `world.backup(state)`'s."""
+    backup = jax.lax.stop_gradient(world.backup(state))
+    return (accel == backup[:, 0]) & (steer == backup[:, 1])
 
 
 def committed(world: CarWorld, state: CarState) -> Array:
@@ -218,8 +309,36 @@ def committed(world: CarWorld, state: CarState) -> Array:
 def swerve_steer(world: CarWorld, state: CarState) -> Array:
     """(N,) steering away from the nearest object ahead: -max_steer, 0 or +max_steer.
 
-    The nearest is the first index at the smallest distance (argmin's choice). With up
-    to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
+    The nearest is the first index at the smallest distance (argmin's choice).
+    """
+    return steer_away(world, state, None)
+
+
+PLAN_GRID_MIN_OBJECTS = 256
+"""Objects (N + M) from which `planned_steer` finds the neighbours within the plan's radius
+with a sort-and-sweep (`mamps.geometry.sweep_pairs`) instead of testing every pair."""
+
+
+def planned_steer(world: CarWorld, state: CarState) -> Array:
+    """(N,) `Planned.plan`: away from the nearest object ahead within `world.plan_radius`.
+
+    With PLAN_GRID_MIN_OBJECTS objects or more the candidates come from a sort-and-sweep over
+    the positions (every pair closer than the radius along x and y is listed), and the
+    every-pair test runs instead when the list overflows. Either way the plan is a
+    deterministic function of the state, which is all Theorem 1 asks of a backup.
+    """
+    if world.n_agents + world.n_obstacles < PLAN_GRID_MIN_OBJECTS:
+        return steer_away(world, state, world.plan_radius)
+    steer, complete = steer_away_listed(world, state, world.plan_radius)
+    return jax.lax.cond(
+        complete, lambda: steer, lambda: steer_away(world, state, world.plan_radius)
+    )
+
+
+def steer_away(world: CarWorld, state: CarState, radius: float | None) -> Array:
+    """(N,) full lock away from the nearest object ahead (within `radius`: None, any distance).
+
+    With up to 16 neighbours (N + M) one variadic reduction finds it, the side it lies on and
     whether anything is ahead (one kernel for five: a swerve rollout step at N = 4 takes
     0.48 us against 0.61 us with separate reductions); with more, plain min-reductions,
     as XLA's CPU variadic reduction is a slow scalar path on long rows (argmin costs 23x
@@ -227,7 +346,10 @@ def swerve_steer(world: CarWorld, state: CarState) -> Array:
     """
     mask, dx, dy, ahead, left = in_car_frames(world, state)
     candidate = mask & (ahead > 0)
-    dist_sq = jnp.where(candidate, dx * dx + dy * dy, jnp.inf)
+    dist_sq = dx * dx + dy * dy
+    if radius is not None:
+        candidate = candidate & (dist_sq <= F32(radius) ** 2)
+    dist_sq = jnp.where(candidate, dist_sq, jnp.inf)
     k = dist_sq.shape[1]
 
     def nearer(a: tuple[Array, ...], b: tuple[Array, ...]) -> tuple[Array, ...]:
@@ -252,3 +374,56 @@ def swerve_steer(world: CarWorld, state: CarState) -> Array:
         any_ahead = jnp.any(candidate, axis=1)
     away = jnp.where(on_left, -F32(world.max_steer), F32(world.max_steer))
     return jnp.where(any_ahead, away, F32(0))
+
+
+PLAN_SWEEP_WINDOW = 16
+"""Positions after each one (in (strip, x) order) that the plan's sort-and-sweep compares."""
+
+
+def steer_away_listed(world: CarWorld, state: CarState, radius: float) -> tuple[Array, Array]:
+    """(`steer_away` within `radius` over listed pairs, complete): the grid path of the plan.
+
+    The pairs of objects closer than `radius` along x and along y are listed by
+    `mamps.geometry.sweep_pairs` (each object's share of the cut-off is radius / 2), each
+    car-car pair seen from both cars; the nearest candidate ahead of each car is then the
+    same lexicographic minimum of (distance, index) as the every-pair test's, over the list.
+    `complete` is False when the list overflowed (the result must then not be used).
+    """
+    n, m = world.n_agents, world.n_obstacles
+    k = n + m
+    p = state.positions
+    objects = jnp.concatenate([p, state.obstacles])
+    gap = jnp.full(k, F32(radius / 2))
+    capacity = 4 * k
+
+    def allowed(a: Array, b: Array) -> Array:
+        return (a < n) | (b < n)  # never two obstacles
+
+    found = sweep_pairs(
+        objects, objects, gap, allowed, PLAN_SWEEP_WINDOW, max(16, k // 32), capacity, 0.0
+    )
+    used = jnp.arange(capacity) < found.count
+    first, second = found.first, found.second
+    # directed (viewer car, object): (first, second) where first is a car, and the reverse
+    viewer = jnp.concatenate([first, second])
+    target = jnp.concatenate([second, first])
+    valid = jnp.concatenate([used, used]) & (viewer < n)
+    viewer = jnp.where(valid, viewer, 0)
+    target = jnp.where(valid, target, 0)
+    # the every-pair test's formulas: j - i, then the car's frame
+    qx = p[viewer, 0] - objects[target, 0]
+    qy = p[viewer, 1] - objects[target, 1]
+    dx, dy = -qx, -qy
+    sin, cos = sincos(state.headings[viewer])
+    ahead = cos * dx + sin * dy
+    left = -sin * dx + cos * dy
+    dist_sq = dx * dx + dy * dy
+    candidate = valid & (ahead > 0) & (dist_sq <= F32(radius) ** 2)
+    dist_sq = jnp.where(candidate, dist_sq, jnp.inf)
+    nearest_sq = jnp.full(n, jnp.inf, F32).at[viewer].min(dist_sq)
+    at_min = candidate & (dist_sq == nearest_sq[viewer])
+    nearest = jnp.full(n, k, jnp.int32).at[viewer].min(jnp.where(at_min, target, k))
+    chosen = at_min & (target == nearest[viewer])
+    on_left = jnp.zeros(n, bool).at[viewer].max(chosen & (left > 0))
+    away = jnp.where(on_left, -F32(world.max_steer), F32(world.max_steer))
+    return jnp.where(nearest < k, away, F32(0)), found.complete

@@ -25,9 +25,11 @@ import jax.numpy as jnp
 from jax import Array
 
 from mamps.cars import trig
+from mamps.cars.backups import steering_memory
 from mamps.cars.clearances import clearances
 from mamps.cars.dynamics import euler
 from mamps.cars.state import CarState
+from mamps.cars.trig import SinCos
 from mamps.geometry import broad_phase_slack, segment_within, sweep_pairs, within
 
 if TYPE_CHECKING:
@@ -94,12 +96,40 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     car stops: a car at rest stays where it is, bit for bit (x + 0 cos dt == x), so the rest
     of each row repeats its last position.
     """
+    backup = world.backup_object
     brake = world.backup(state)
-    accel, steer = brake[:, 0], brake[:, 1]
-    start = jnp.stack([world.step(state, a).agents for a in (brake, first_actions)])  # (2, N, 4)
-    # Braking straight keeps the heading (theta + (v / L) tan(0) dt == theta exactly), so the
-    # steps' sin and cos are taken once.
-    sincos = trig.sincos(start[..., 3])
+    starts = [world.step(state, a) for a in (brake, first_actions)]
+    start = jnp.stack([s.agents for s in starts])  # (2, N, 4)
+    if backup.memory:  # the backup reads each variant's memory, held from its first step
+        memory = jnp.stack([steering_memory(s) for s in starts])  # (2, N)
+
+        def actions(agents: Array) -> tuple[Array, Array]:
+            def one(a: Array, m: Array) -> Array:
+                return backup.actions(
+                    world,
+                    CarState(
+                        a, state.goals, state.obstacles, state.t, state.invalid_action, steer=m
+                    ),
+                )
+
+            both = jax.vmap(one)(agents, memory)
+            return both[..., 0], both[..., 1]
+
+        sincos: SinCos = trig.sincos
+    else:
+        # A per-car backup without a memory is the brake: it brakes straight, which keeps
+        # the heading (theta + (v / L) tan(0) dt == theta exactly), so the steps' sin and cos
+        # are taken once.
+        accel, steer = brake[:, 0], brake[:, 1]
+
+        def actions(agents: Array) -> tuple[Array, Array]:
+            return accel, steer
+
+        fixed = trig.sincos(start[..., 3])
+
+        def sincos(_: Array) -> tuple[Array, Array]:
+            return fixed
+
     never = horizon + 1
     chunks = max(1, -(-(horizon - 1) // CONTACT_CHUNK))  # of the steps k = 2 .. horizon
 
@@ -116,7 +146,7 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     def body(c: Loop) -> Loop:
         def step(carry: tuple[Array, Array], j: Array) -> tuple[tuple[Array, Array], Array]:
             agents, stop = carry
-            nxt = euler(world, agents, accel, steer, lambda _: sincos)
+            nxt = euler(world, agents, *actions(agents), sincos)
             k = 2 + CONTACT_CHUNK * c.chunk + j
             stop = jnp.where((stop == never) & (nxt[..., 2] == 0) & (k <= horizon), k, stop)
             return (nxt, stop), nxt[..., :2]

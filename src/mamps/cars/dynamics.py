@@ -41,11 +41,7 @@ def step(
     actions = jnp.where(invalid[:, None], brake_action(world), actions)
     accel = jnp.clip(actions[:, 0], -world.max_accel, world.max_accel)
     steer = jnp.clip(actions[:, 1], -world.max_steer, world.max_steer)
-    memory = state.steer
-    if world.backup_object.memory:  # the backup's steering, where it was executed
-        backup = jax.lax.stop_gradient(world.backup(state))
-        on_backup = (accel == backup[:, 0]) & (steer == backup[:, 1])
-        memory = jnp.where(on_backup, steer, F32(0))
+    memory = world.backup_object.next_memory(world, state, accel, steer)
     # 2) integrate (explicit Euler, float32)
     agents = integrate(world, state.agents, accel, steer)
     # 3) the disturbance: a given slip moves the positions; none grows the predicted set

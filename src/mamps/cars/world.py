@@ -88,6 +88,9 @@ class CarWorld:
     swerve's would be uncertain (docs/robust.md). All stop within `recovery_horizon` and
     keep a car at rest at rest. The default is "swerve" (its liveness against the brake:
     docs/backups.md); "brake" is the paper's."""
+    plan_radius: float = 1.0
+    """The "planned" backup steers away from the nearest object ahead within this distance
+    (m) of the car's centre, and straight when there is none."""
     swerve_slow_speed: float = 1.0
     """At or below this speed the swerve, while it steers, brakes at only
     `swerve_decel_fraction` of max_accel, so that a slow car turns further before it stops."""
@@ -374,6 +377,7 @@ def _validate(world: CarWorld) -> None:
     )
     for name in (
         "swerve_slow_speed",
+        "plan_radius",
         "obstacle_radius",
         "goal_radius",
         "margin",
