@@ -10,9 +10,11 @@ the benchmark compare the JAX shield with it decision for decision.
   fully away from the nearest robot or obstacle ahead while braking, fully, or at
   `swerve_decel_fraction` of max_accel while it steers at or below `swerve_slow_speed`; or
   `backup_policy="committed"`: the swerve, except that a car whose last step executed the
-  backup's action at full lock steers so again. Its states carry that memory as a fifth
-  column (x, y, v, theta, last steering where that step was the backup's, else 0), which
-  `step` writes.
+  backup's action at full lock steers so again; or `backup_policy="planned"`: the swerve's
+  rule (within `plan_radius`) applied by `step` to the state before it, held while the car
+  executes the backup. Their states carry the memory as a fifth column (x, y, v, theta, and
+  the committed backup's last steering where that step was the backup's, else 0, or the
+  planned backup's plan), which `step` writes.
 - `is_recoverable`: Algorithm 2 line by line, with a leading batch axis so that many checks
   run at once. The safety test of step t is step safety (the segment from the previous state;
   for t = 0 the segment from the shield's current state), which is the paper's check at the
@@ -55,6 +57,7 @@ class Cars:
     backup_policy: str = "brake"
     swerve_slow_speed: float = 1.0
     swerve_decel_fraction: float = 0.25
+    plan_radius: float = 1.0
 
     # ---------------------------------------------------------------- dynamics f
 
@@ -76,10 +79,15 @@ class Cars:
         out[..., 1] = y + v * np.sin(th) * dt
         out[..., 2] = np.clip(v + a * dt, F32(0), F32(self.max_speed))
         out[..., 3] = th + (v / F32(self.wheelbase)) * np.tan(steer) * dt
-        if self.backup_policy == "committed":  # the executed steering where it was the backup's
+        if self.backup_policy in ("committed", "planned"):
             backup = self.backup(agents, obstacles)
             on_backup = (a == backup[..., 0]) & (steer == backup[..., 1])
-            out[..., 4] = np.where(on_backup, steer, F32(0))
+            if self.backup_policy == "committed":  # the executed steering, the backup's
+                out[..., 4] = np.where(on_backup, steer, F32(0))
+            else:  # the plan kept on the backup, else planned from the state before the step
+                assert obstacles is not None
+                plan = self.steer_away(agents, obstacles, self.plan_radius)
+                out[..., 4] = np.where(on_backup, agents[..., 4], plan)
         return out
 
     def backup(self, agents: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
@@ -99,7 +107,24 @@ class Cars:
         brake = np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
         if self.backup_policy == "brake":
             return brake
-        assert self.backup_policy in ("swerve", "committed") and obstacles is not None
+        if self.backup_policy == "planned":  # the plan in the fifth column
+            steer = agents[..., 4].astype(F32)
+        else:
+            assert self.backup_policy in ("swerve", "committed") and obstacles is not None
+            steer = self.steer_away(agents, obstacles, None)
+        if self.backup_policy == "committed":
+            last = agents[..., 4]
+            steer = np.where(np.abs(last) == F32(self.max_steer), last, steer).astype(F32)
+        slow = agents[..., 2] <= F32(self.swerve_slow_speed)
+        gentle = F32(-self.max_accel * self.swerve_decel_fraction)
+        accel = np.where((steer != 0) & slow, gentle, F32(-self.max_accel))
+        return np.stack([accel, steer], axis=-1)
+
+    def steer_away(
+        self, agents: np.ndarray, obstacles: np.ndarray, radius: float | None
+    ) -> np.ndarray:
+        """The swerve's steering (..., N): away from the nearest object ahead (within
+        `radius`; None: at any distance), straight where there is none."""
         p, th = agents[..., :2], agents[..., 3]
         n = p.shape[-2]
         others = np.concatenate([p, obstacles], axis=-2)  # (..., N + M, 2)
@@ -109,18 +134,13 @@ class Cars:
         left = -sin * rel[..., 0] + cos * rel[..., 1]
         itself = np.eye(n, others.shape[-2], dtype=bool)
         candidate = (ahead > 0) & ~itself
+        if radius is not None:
+            candidate &= _sq(rel) <= F32(radius) ** 2
         d_sq = np.where(candidate, _sq(rel), np.inf)
         nearest = np.argmin(d_sq, axis=-1)[..., None]
         side = np.take_along_axis(left, nearest, axis=-1)[..., 0]
         away = np.where(side > 0, F32(-self.max_steer), F32(self.max_steer))
-        steer = np.where(candidate.any(axis=-1), away, F32(0)).astype(F32)
-        if self.backup_policy == "committed":
-            last = agents[..., 4]
-            steer = np.where(np.abs(last) == F32(self.max_steer), last, steer).astype(F32)
-        slow = agents[..., 2] <= F32(self.swerve_slow_speed)
-        gentle = F32(-self.max_accel * self.swerve_decel_fraction)
-        accel = np.where((steer != 0) & slow, gentle, F32(-self.max_accel))
-        return np.stack([accel, steer], axis=-1)
+        return np.where(candidate.any(axis=-1), away, F32(0)).astype(F32)
 
     # ---------------------------------------------------------------- sets
 

@@ -83,8 +83,8 @@ def moving_states() -> CarState:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("backup", "disturbance"),
-    [("brake", 0.1), ("swerve", 0.05), ("committed", 0.05)],
-    ids=["brake", "swerve", "committed"],
+    [("brake", 0.1), ("swerve", 0.05), ("committed", 0.05), ("planned", 0.05)],
+    ids=["brake", "swerve", "committed", "planned"],
 )
 @pytest.mark.parametrize("mode", ["adversarial", "random"])
 @settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -451,7 +451,7 @@ def test_evaluate_runs_the_committed_backup_with_its_memory(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("robust_states")
-@pytest.mark.parametrize("backup", ["brake", "swerve", "committed"])
+@pytest.mark.parametrize("backup", ["brake", "swerve", "committed", "planned"])
 def test_the_disturbed_model_meets_the_theorems_assumptions(backup, moving_states):
     """`check_system` on a D > 0 world with slips in its states: stable within safe,
     safe_step implies safe(next), step_checks agreement, and every agent unsafe or stable

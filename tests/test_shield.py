@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 import reference_shield as ref
 from mamps import CarState, CarWorld, scenarios, shield
-from mamps.cars import BACKUP_POLICIES
+from mamps.cars import BACKUP_POLICIES, BACKUPS
 from mamps.checker import check_system
 from mamps.shield import Shield, is_recoverable
 from memories import steering_memory
@@ -33,10 +33,10 @@ OBSTACLES = 3
 SLOW = pytest.mark.slow
 
 
-STATELESS_BACKUPS = tuple(b for b in BACKUP_POLICIES if b != "committed")
+STATELESS_BACKUPS = tuple(b for b in BACKUP_POLICIES if not BACKUPS[b].memory)
 """The backups without a steering memory, for the cases whose states have none; the
-committed backup has its own cases (parity with the transcription, whose states carry the
-memory as a fifth column; Theorem 1 at N = 4; `check_system`)."""
+committed and planned backups have their own cases (parity with the transcription, whose
+states carry the memory as a fifth column; Theorem 1 at N = 4; `check_system`)."""
 
 
 def modes_and_backups(
@@ -51,8 +51,11 @@ def modes_and_backups(
     ]
 
 
-THEOREM_CASES = [(n, b) for b in STATELESS_BACKUPS for n in (2, 3, 4, 8)] + [(4, "committed")]
-"""(N, backup) of the Theorem 1 episodes (the committed backup at N = 4 only)."""
+THEOREM_CASES = [(n, b) for b in STATELESS_BACKUPS for n in (2, 3, 4, 8)] + [
+    (4, "committed"),
+    (4, "planned"),
+]
+"""(N, backup) of the Theorem 1 episodes (the backups with a memory at N = 4 only)."""
 
 
 # --------------------------------------------------------------------------- random states
@@ -288,6 +291,29 @@ def test_committed_decisions_match_the_transcription(n: int, safety: str) -> Non
     np.testing.assert_array_equal(steering[on_backup & ~held], want_swerve[on_backup & ~held])
     print(
         f"N={n} {safety} committed: MAMPS intervened in {intervened.mean():.1%} of states; "
+        f"all-backup failed in {diverged / len(intervened):.1%}"
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("n", "safety"), [(3, "sampled"), (4, "swept")])
+def test_planned_decisions_match_the_transcription(n: int, safety: str) -> None:
+    # The planned backup with a plan in the memory (full lock either way, 0, or inside the
+    # lock, a quarter each), transcribed as the agents' fifth column: the backup steers the
+    # plan, and a car that executes the learned action plans from the state before the step.
+    states = with_memory(random_states(seed=n, n=n, m=OBSTACLES, count=SWERVE_PARITY_STATES))
+    memory = states["agents"][..., 4]
+    got, diverged = assert_parity(states, safety, backup="planned")
+    intervened = ~got["mamps"]["use_learned"].all(axis=1)
+    assert (
+        0.1 < intervened.mean() < 0.9
+        and (got["mamps"]["use_learned"].any(axis=1) & intervened).any()
+    )
+    on_backup = ~got["mamps"]["use_learned"]
+    steering = got["mamps"]["actions"][..., 1]
+    np.testing.assert_array_equal(steering[on_backup], memory[on_backup])
+    print(
+        f"N={n} {safety} planned: MAMPS intervened in {intervened.mean():.1%} of states; "
         f"all-backup failed in {diverged / len(intervened):.1%}"
     )
 

@@ -709,8 +709,11 @@ def test_backup_brakes_by_its_rule_and_steers_by_the_policy(backup: str) -> None
     if backup == "brake":  # the paper's: exactly [-max_accel, 0] for every car
         assert np.all(accel == -world.max_accel) and not steer.any()
         return
-    np.testing.assert_array_equal(np.abs(steer[steer != 0]), np.float32(world.max_steer))
-    assert 0.8 < np.mean(steer != 0) < 1 and 0.3 < np.mean(steer > 0) < 0.7
+    if backup == "planned":  # the plan in the memory, whatever it holds
+        np.testing.assert_array_equal(steer, np.asarray(states.steer))
+    else:
+        np.testing.assert_array_equal(np.abs(steer[steer != 0]), np.float32(world.max_steer))
+        assert 0.8 < np.mean(steer != 0) < 1 and 0.3 < np.mean(steer > 0) < 0.7
     # full braking, except while steering at or below swerve_slow_speed: a quarter of it
     gentle = (steer != 0) & (np.asarray(states.speeds) <= np.float32(world.swerve_slow_speed))
     np.testing.assert_array_equal(accel, np.where(gentle, np.float32(-0.25), np.float32(-1.0)))

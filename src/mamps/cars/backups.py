@@ -19,7 +19,7 @@ from mamps.cars import robust
 from mamps.cars.clearances import in_car_frames
 from mamps.cars.state import F32, CarState
 from mamps.cars.trig import sincos
-from mamps.geometry import sweep_pairs
+from mamps.geometry import broad_phase_slack, sweep_pairs
 
 if TYPE_CHECKING:
     from mamps.cars.world import CarWorld
@@ -383,8 +383,8 @@ PLAN_SWEEP_WINDOW = 16
 def steer_away_listed(world: CarWorld, state: CarState, radius: float) -> tuple[Array, Array]:
     """(`steer_away` within `radius` over listed pairs, complete): the grid path of the plan.
 
-    The pairs of objects closer than `radius` along x and along y are listed by
-    `mamps.geometry.sweep_pairs` (each object's share of the cut-off is radius / 2), each
+    The pairs of objects closer than `radius` (plus a float32 slack) along x and along y are
+    listed by `mamps.geometry.sweep_pairs` (each object's share: half of that), each
     car-car pair seen from both cars; the nearest candidate ahead of each car is then the
     same lexicographic minimum of (distance, index) as the every-pair test's, over the list.
     `complete` is False when the list overflowed (the result must then not be used).
@@ -393,7 +393,10 @@ def steer_away_listed(world: CarWorld, state: CarState, radius: float) -> tuple[
     k = n + m
     p = state.positions
     objects = jnp.concatenate([p, state.obstacles])
-    gap = jnp.full(k, F32(radius / 2))
+    # each object's share of the cut-off, with the broad phase's float32 slack: the list
+    # holds every pair within the radius, which the every-pair test's own formula then tests
+    slack = broad_phase_slack(jnp.max(jnp.where(jnp.isfinite(objects), jnp.abs(objects), 0)))
+    gap = jnp.full(k, F32(radius / 2)) + slack
     capacity = 4 * k
 
     def allowed(a: Array, b: Array) -> Array:

@@ -16,6 +16,7 @@ rollout) when the pair list would overflow its capacity.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -28,7 +29,7 @@ from mamps.cars import trig
 from mamps.cars.backups import steering_memory
 from mamps.cars.clearances import clearances
 from mamps.cars.dynamics import euler
-from mamps.cars.state import CarState
+from mamps.cars.state import F32, CarState
 from mamps.cars.trig import SinCos
 from mamps.geometry import broad_phase_slack, segment_within, sweep_pairs, within
 
@@ -115,7 +116,13 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
             both = jax.vmap(one)(agents, memory)
             return both[..., 0], both[..., 1]
 
-        sincos: SinCos = trig.sincos
+        # The steps' headings turn by at most `turn` in all, so when every start heading is
+        # that far inside SINCOS_LIMIT the step's sin and cos are Cephes' polynomials
+        # throughout (`trig.sincos` selects them there, bit for bit) and XLA's are skipped.
+        turn = horizon * world.max_speed / world.wheelbase * math.tan(world.max_steer) * world.dt
+        headings = jnp.abs(start[..., 3])
+        polynomial = jnp.all(headings <= F32(max(0.0, trig.SINCOS_LIMIT - turn - 1)))
+        sincos_options: tuple[SinCos, ...] = (trig.sincos, trig.sincos_poly)
     else:
         # A per-car backup without a memory is the brake: it brakes straight, which keeps
         # the heading (theta + (v / L) tan(0) dt == theta exactly), so the steps' sin and cos
@@ -127,8 +134,11 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
 
         fixed = trig.sincos(start[..., 3])
 
-        def sincos(_: Array) -> tuple[Array, Array]:
+        def same(_: Array) -> tuple[Array, Array]:
             return fixed
+
+        polynomial = jnp.asarray(False)
+        sincos_options = (same,)
 
     never = horizon + 1
     chunks = max(1, -(-(horizon - 1) // CONTACT_CHUNK))  # of the steps k = 2 .. horizon
@@ -143,7 +153,7 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
     def moving(c: Loop) -> Array:
         return (c.chunk < chunks) & jnp.any(c.stop == never)
 
-    def body(c: Loop) -> Loop:
+    def body(c: Loop, sincos: SinCos) -> Loop:
         def step(carry: tuple[Array, Array], j: Array) -> tuple[tuple[Array, Array], Array]:
             agents, stop = carry
             nxt = euler(world, agents, *actions(agents), sincos)
@@ -169,7 +179,14 @@ def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon
         x=jnp.zeros(shape),
         y=jnp.zeros(shape),
     )
-    end = jax.lax.while_loop(moving, body, first)
+
+    def simulate(sincos: SinCos) -> Loop:
+        return jax.lax.while_loop(moving, lambda c: body(c, sincos), first)
+
+    if len(sincos_options) == 1:
+        end = simulate(sincos_options[0])
+    else:
+        end = jax.lax.cond(polynomial, *(lambda f=f: simulate(f) for f in reversed(sincos_options)))
     # rows of k = 0 .. CONTACT_CHUNK * ceil(horizon / CONTACT_CHUNK), as the contact test's
     # windows read them (past the horizon: the last position reached)
     length = -(-horizon // CONTACT_CHUNK) * CONTACT_CHUNK + 1
