@@ -1,22 +1,24 @@
-"""MAMPS decision time from 4 to 1,024 cars: the braking broad phase against the dense test.
+"""MAMPS decision time from 4 to 4,096 cars: the broad phase against the dense test, per backup.
 
-Run: `.venv/bin/python benchmarks/scale.py [--sizes 4 16 64 256 1024] [--calls 30]`.
+Run: `.venv/bin/python benchmarks/scale.py [--sizes 4 64 256 1024 4096] [--calls 30]`.
 
 Worlds at the paper's 4A4O density: N agents and M = N obstacles in [-w, w]^2 with
 w = sqrt(N) / 2 (the paper's arena at N = 4). States are mid-episode: from random starts the
-`goal` policy (mamps.baselines) drives under MAMPS, and the states of steps 30, 35, ..., 70
-are kept with the policy's proposals (cars then move at varied speeds among cars the shield
-has stopped). Each row times batch-1 decisions of `jax.jit(Shield(world, "mamps"))` with JAX's
-CPU async dispatch off (median and p99 over `--calls` calls cycling through the states), on
-the same states:
+`goal` policy (mamps.baselines) drives under MAMPS with the planned backup, and the states of
+steps 30, 35, ..., 70 are kept with the policy's proposals (cars then move at varied speeds
+among cars the shield has stopped). Each row times batch-1 decisions of
+`jax.jit(Shield(world, "mamps"))` with JAX's CPU async dispatch off (median and p99 over
+`--calls` calls cycling through the states), on the same states:
 
-- brake, broad phase: `CarWorld(backup_policy="brake", broad_phase="on")` (mamps.cars.broad_phase);
-- brake, dense: the same world with `broad_phase="off"` (every pair at every rollout step),
-  as the ratio's reference, up to `--dense-max` agents;
-- swerve (the library's default backup; it has no broad phase, its rollouts depend on the
-  other cars), dense, up to `--swerve-max` agents.
+- planned, broad phase: `CarWorld(backup_policy="planned", broad_phase="on")`, the backup
+  that scales (mamps.cars.backups.Planned, mamps.cars.broad_phase);
+- brake, broad phase: the paper's backup, `backup_policy="brake"`;
+- planned, dense and brake, dense: the same worlds with `broad_phase="off"` (every pair at
+  every rollout step), as the ratios' reference, up to `--dense-max` agents;
+- swerve, dense (its rollouts depend on the other cars: no broad phase), up to
+  `--swerve-max` agents.
 
-The decisions of the two brake rows are compared on every state (they must be equal). A
+The decisions of each backup's two rows are compared on every state (they must be equal). A
 log-log plot of decision time against N is written to `--plot` (docs/scale.png).
 """
 
@@ -80,63 +82,69 @@ def decide_all(world: CarWorld, states: CarState, proposed: jax.Array) -> dict[s
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 16, 64, 256, 1024])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 64, 256, 1024, 4096])
     parser.add_argument("--calls", type=int, default=30, help="timed calls per row")
-    parser.add_argument("--dense-max", type=int, default=1024, help="largest N for brake, dense")
-    parser.add_argument("--swerve-max", type=int, default=256, help="largest N for swerve")
+    parser.add_argument("--dense-max", type=int, default=1024, help="largest N for the dense rows")
+    parser.add_argument("--swerve-max", type=int, default=64, help="largest N for swerve")
     parser.add_argument("--plot", type=Path, default=Path("docs/scale.png"))
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = parser.parse_args()
     mamps.configure_cpu()
 
     rows: list[dict] = []
-    print(f"{'N':>5} {'path':<20} {'median ms':>10} {'p99 ms':>9} {'checks':>7} {'vs dense':>9}")
+    print(f"{'N':>5} {'path':<22} {'median ms':>10} {'p99 ms':>9} {'checks':>7} {'vs dense':>9}")
     for n in args.sizes:
-        fast_world = scale_world(n, "brake", "on")
+        planned = scale_world(n, "planned", "on")
         episodes = 1 if n >= 256 else 4
         t0 = time.perf_counter()
-        states, proposed = mid_episode_states(fast_world, episodes)
+        states, proposed = mid_episode_states(planned, episodes)
         made = time.perf_counter() - t0
-        fast = decide_all(fast_world, states, proposed)
+        stateless = dataclasses.replace(states, steer=None)  # the brake keeps no memory
         speeds = np.asarray(states.speeds)
         print(
             f"# N={n}: {len(proposed)} states in {made:.0f} s; speeds median "
-            f"{np.median(speeds):.2f}, p90 {np.quantile(speeds, 0.9):.2f}, max {speeds.max():.2f}; "
-            f"backup fraction {1 - fast['use_learned'].mean():.2f}"
+            f"{np.median(speeds):.2f}, p90 {np.quantile(speeds, 0.9):.2f}, max {speeds.max():.2f}"
         )
-        paths = [("brake, broad phase", fast_world)]
-        if n <= args.dense_max:
-            paths.append(("brake, dense", dataclasses.replace(fast_world, broad_phase="off")))
+        paths = []
+        for backup, backup_states in (("planned", states), ("brake", stateless)):
+            fast = scale_world(n, backup, "on")
+            paths.append((f"{backup}, broad phase", fast, backup_states))
+            if n <= args.dense_max:
+                dense = dataclasses.replace(fast, broad_phase="off")
+                paths.append((f"{backup}, dense", dense, backup_states))
         if n <= args.swerve_max:
-            paths.append(("swerve, dense", scale_world(n, "swerve", "off")))
-        reference = None
-        for name, world in paths:
-            infos = fast if name == "brake, broad phase" else decide_all(world, states, proposed)
-            if name == "brake, dense":
+            paths.append(("swerve, dense", scale_world(n, "swerve", "off"), stateless))
+        decided: dict[str, dict[str, np.ndarray]] = {}
+        for name, world, on in paths:
+            infos = decided[name] = decide_all(world, on, proposed)
+            backup, path = name.split(", ")
+            if path == "dense" and f"{backup}, broad phase" in decided:
                 for f in FIELDS:
-                    if not np.array_equal(infos[f], fast[f]):
-                        raise SystemExit(f"N={n}: the broad phase's {f} differs from dense")
-            slow = name == "swerve, dense" and n > 64
+                    if not np.array_equal(infos[f], decided[f"{backup}, broad phase"][f]):
+                        raise SystemExit(
+                            f"N={n}: the {backup} broad phase's {f} differs from dense"
+                        )
+            slow = path == "dense" and n > 64
             calls = max(3, args.calls // 10) if slow else args.calls
-            median, p99 = decision_latency(Shield(world, "mamps"), states, proposed, calls)
-            row = {
-                "n": n,
-                "path": name,
-                "median_ms": median / 1e3,
-                "p99_ms": p99 / 1e3,
-                "checks": float(infos["iterations"].mean()),
-            }
-            if name == "brake, dense":
-                reference = median
-            rows.append(row)
-        for row in rows:
-            if row["n"] != n:
-                continue
-            if row["path"] == "brake, broad phase" and reference is not None:
-                row["speedup_vs_dense"] = reference / 1e3 / row["median_ms"]
+            median, p99 = decision_latency(Shield(world, "mamps"), on, proposed, calls)
+            rows.append(
+                {
+                    "n": n,
+                    "path": name,
+                    "median_ms": median / 1e3,
+                    "p99_ms": p99 / 1e3,
+                    "checks": float(infos["iterations"].mean()),
+                    "backup_fraction": float(1 - infos["use_learned"].mean()),
+                }
+            )
+        here = {r["path"]: r for r in rows if r["n"] == n}
+        for name, row in here.items():
+            backup, path = name.split(", ")
+            if path == "broad phase" and f"{backup}, dense" in here:
+                row["speedup_vs_dense"] = here[f"{backup}, dense"]["median_ms"] / row["median_ms"]
             ratio = f"{row['speedup_vs_dense']:.1f}x" if "speedup_vs_dense" in row else ""
             print(
-                f"{n:>5} {row['path']:<20} {row['median_ms']:>10.3f} {row['p99_ms']:>9.3f} "
+                f"{n:>5} {name:<22} {row['median_ms']:>10.3f} {row['p99_ms']:>9.3f} "
                 f"{row['checks']:>7.2f} {ratio:>9}"
             )
     if args.json:
@@ -151,7 +159,13 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for name in ("brake, broad phase", "brake, dense", "swerve, dense"):
+    for name in (
+        "planned, broad phase",
+        "planned, dense",
+        "brake, broad phase",
+        "brake, dense",
+        "swerve, dense",
+    ):
         pts = [(r["n"], r["median_ms"]) for r in rows if r["path"] == name]
         if pts:
             ax.loglog(*zip(*pts, strict=True), "o-", label=name)

@@ -53,9 +53,10 @@ class WorldFlags:
     margin: Annotated[float | None, _default("margin")] = None
     """Safety margin m added to every contact distance."""
     backup: Annotated[BackupName | None, _default("backup_policy")] = None
-    """The shields' backup: "swerve" (brake, steering away from what is ahead), "committed"
-    (the swerve, holding a full-lock steering once taken: for a shield assuming slips) or
-    "brake"."""
+    """The shields' backup: "swerve" (brake, steering away from what is ahead), "planned"
+    (the swerve's steering decided before each step and held: the broad phase covers it, for
+    64 cars and more), "committed" (the swerve, holding a full-lock steering once taken: for
+    a shield assuming slips) or "brake"."""
 
     def world_fields(self) -> dict[str, Any]:
         """The `CarWorld` fields these flags set (the unset ones left out)."""

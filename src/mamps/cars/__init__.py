@@ -6,7 +6,7 @@ are pure JAX functions over a frozen `CarState`. Inside, one module per concept:
 - `state`: `CarState`;
 - `dynamics`: the Euler step; `trig`: its float32 polynomial sin, cos and tan;
 - `clearances` and `safety`: clearances, contacts, swept safety, the early decision;
-- `backups`: `Brake`, `Swerve`, `Committed` behind the `Backup` protocol;
+- `backups`: `Brake`, `Swerve`, `Committed`, `Planned` behind the `Backup` protocol;
 - `broad_phase`: exact pair lists for backups whose rollouts are per car;
 - `robust`: the slip tube of a disturbed world;
 - `task`: observations, rewards, reaching and truncation;
@@ -20,6 +20,7 @@ from mamps.cars.backups import (
     BackupName,
     Brake,
     Committed,
+    Planned,
     Swerve,
 )
 from mamps.cars.broad_phase import BROAD_PHASE_MIN_AGENTS
@@ -51,5 +52,6 @@ __all__ = [
     "CarState",
     "CarWorld",
     "Committed",
+    "Planned",
     "Swerve",
 ]

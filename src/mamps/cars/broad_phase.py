@@ -1,17 +1,18 @@
-"""The car world's exact broad phase for a backup whose rollouts are per car ("brake").
+"""The car world's exact broad phase for a backup whose rollouts are per car ("brake", "planned").
 
-Under the braking backup (`Backup.per_car`) every car's rollout depends on its own state
-alone: it brakes in a straight line. So, once per shield decision, the trajectories of both
-possible first actions of every car (its proposed action or the backup) are simulated with
-the world's own `step`, a sort-and-sweep in strips over their bounding boxes
-(`mamps.geometry.sweep_pairs`) finds the pairs of cars (and car-obstacle pairs) that can
-come within a clearance at all, and for those pairs only the first contact step of each
+Under such a backup (`Backup.per_car`) every car's rollout from the next state depends on
+its own state and first action alone: the brake brakes in a straight line, the planned
+backup steers the plan it made before the step. So, once per shield decision, the
+trajectories of both possible first actions of every car (its proposed action or the backup)
+are simulated with the world's own `step`, a sort-and-sweep in strips over their bounding
+boxes (`mamps.geometry.sweep_pairs`) finds the pairs of cars (and car-obstacle pairs) that
+can come within a clearance at all, and for those pairs only the first contact step of each
 combination of first actions is computed with the dense test's formula (four for two cars,
 two for a car and an obstacle, which has one trajectory). A recoverability check of a
 configuration b is then a lookup: agent i is recoverable when it stops (speed 0) within the
 horizon before its first contact. This equals the shield's generic rollout bit for bit
-(tests/test_broad_phase.py) and is reported incomplete (the shield then runs its generic
-rollout) when the pair list would overflow its capacity.
+(tests/test_broad_phase.py, tests/test_planned_backup.py) and is reported incomplete (the
+shield then runs its generic rollout) when the pair list would overflow its capacity.
 """
 
 from __future__ import annotations
@@ -89,9 +90,10 @@ class Tracks(eqx.Module):
 def trajectories(world: CarWorld, state: CarState, first_actions: Array, horizon: int) -> Tracks:
     """`Tracks` for the backup (variant 0) and `first_actions` (variant 1).
 
-    The first step is the world's `step`; the `horizon - 1` braking steps after it are its
-    formula `dynamics.euler` (the shield's rollout x_0 .. x_{horizon-1} is k = 1 ..
-    horizon), for both variants at once, CONTACT_CHUNK steps per loop iteration
+    The first step is the world's `step` (which writes a planned backup's memory); the
+    `horizon - 1` backup steps after it are its formula `dynamics.euler` with the backup's
+    actions of each variant's own speed and memory (the shield's rollout x_0 .. x_{horizon-1}
+    is k = 1 .. horizon), for both variants at once, CONTACT_CHUNK steps per loop iteration
     (TRAJECTORY_UNROLL of them unrolled at a time: a loop iteration costs XLA's CPU backend
     more than a step, and each unrolled step costs compile time), and only until the last
     car stops: a car at rest stays where it is, bit for bit (x + 0 cos dt == x), so the rest

@@ -85,9 +85,12 @@ class CarWorld:
     keeps that steering until it stops (the state's `steer` remembers it; a policy's own
     full lock does not commit): its steering then no longer depends on the positions, so a
     shield assuming a slip bound (`disturbance` > 0) can trust its rollouts where the
-    swerve's would be uncertain (docs/robust.md). All stop within `recovery_horizon` and
-    keep a car at rest at rest. The default is "swerve" (its liveness against the brake:
-    docs/backups.md); "brake" is the paper's."""
+    swerve's would be uncertain (docs/robust.md). "planned" decides the swerve's steering
+    (within `plan_radius`) from the state before each step and holds it to rest (the
+    state's `steer` keeps the plan), so a car's backup path depends on that car alone and
+    the exact broad phase covers it: the backup for hundreds of cars (docs/scale.md). All
+    stop within `recovery_horizon` and keep a car at rest at rest. The default is "swerve"
+    (its liveness against the others: docs/backups.md); "brake" is the paper's."""
     plan_radius: float = 1.0
     """The "planned" backup steers away from the nearest object ahead within this distance
     (m) of the car's centre, and straight when there is none."""
@@ -98,10 +101,11 @@ class CarWorld:
     """Fraction of max_accel the swerve brakes with while steering at or below
     `swerve_slow_speed` (1.0: always full braking)."""
     broad_phase: Literal["auto", "on", "off"] = "auto"
-    """The shield's exact broad phase for the "brake" backup (`mamps.cars.broad_phase`): "on", "off"
-    (the dense test of every pair at every rollout step), or "auto": on from
-    BROAD_PHASE_MIN_AGENTS agents. The decisions are the same either way; "on" needs
-    backup_policy="brake" (the swerve's rollouts depend on the other cars)."""
+    """The shield's exact broad phase for the "brake" and "planned" backups
+    (`mamps.cars.broad_phase`): "on", "off" (the dense test of every pair at every rollout
+    step), or "auto": on from BROAD_PHASE_MIN_AGENTS agents. The decisions are the same
+    either way; "on" needs one of those backups (the swerve's rollouts depend on the other
+    cars)."""
     pair_capacity: int | None = None
     """Slots of the broad phase's candidate pair list (None: 4 (N + M)). A decision whose
     pairs do not fit runs the dense test instead (never a truncated list)."""
@@ -192,7 +196,7 @@ class CarWorld:
         """`CarState.steer` of a state without history, of batch `shape`.
 
         Zeros (shape + (N,)) where the backup reads the steering memory
-        (backup_policy="committed"), else None.
+        (backup_policy="committed" or "planned"), else None.
         """
         if not self.backup_object.memory:
             return None
@@ -217,7 +221,9 @@ class CarWorld:
         and `invalid_action` of the returned state says which agents sent one. A committed
         world's step records in `steer` each car's steering where the (clipped) action it
         executed is exactly `backup(state)`'s, and 0 where it is not: only the backup
-        commits, not a policy that steers at full lock.
+        commits, not a policy that steers at full lock. A planned world's step keeps a car's
+        plan in `steer` where it executed `backup(state)`'s action, and else writes the plan
+        made from `state` (`mamps.cars.backups.Planned`).
 
         `disturbance` (N, 2), the slip w_i of each car, is added to the positions after the
         Euler update, each scaled down to the bound D v_i dt where it is longer (a non-finite
@@ -237,7 +243,8 @@ class CarWorld:
         nothing is ahead; full braking, except that a car at or below `swerve_slow_speed`
         that steers brakes at `swerve_decel_fraction` of it, turning further before it
         stops. "committed": the swerve, but a car whose last step executed this backup's
-        action at full lock (`state.steer` = +-max_steer) steers so again. The
+        action at full lock (`state.steer` = +-max_steer) steers so again. "planned": the
+        plan in `state.steer`, braking as the swerve does. The
         speed falls every step either way, and a car at rest neither moves nor turns, so
         stable agents stay stable.
         """
@@ -296,7 +303,7 @@ class CarWorld:
     ) -> tuple[Callable[[Array], Array], Array] | None:
         """The shield's optional fast recoverability check (see `mamps.system`), or None.
 
-        With a per-car backup ("brake") and the broad phase on,
+        With a per-car backup ("brake", "planned") and the broad phase on,
         `mamps.cars.broad_phase.recovery_check`: both first actions' trajectories once per
         decision, then a lookup per configuration; None otherwise (the shield runs its
         generic rollout).
@@ -411,7 +418,7 @@ def _validate(world: CarWorld) -> None:
         world.broad_phase != "on" or BACKUPS[world.backup_policy].per_car,
         "broad_phase",
         world.broad_phase,
-        '"auto" or "off" with backup_policy="swerve" (the broad phase serves "brake")',
+        '"auto" or "off" with this backup (the broad phase serves "brake" and "planned")',
     )
     _check(
         math.isfinite(world.disturbance) and world.disturbance >= 0,
