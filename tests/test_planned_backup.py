@@ -14,6 +14,7 @@ import pytest
 from mamps import CarState, CarWorld, Shield, ShieldInfo
 from mamps.baselines import adversarial_policy, goal_policy, random_policy
 from mamps.cars import backups, broad_phase
+from mamps.geometry import broad_phase_slack
 
 FIELDS = ("use_learned", "recoverable", "certified", "iterations")
 MODES = ("swept", "sampled")
@@ -239,3 +240,62 @@ def test_auto_turns_the_broad_phase_on_for_the_planned_backup_from_64_cars() -> 
     assert at(n_agents=64, arena_half_width=4).uses_broad_phase
     assert not at(n_agents=16, arena_half_width=2).uses_broad_phase
     assert not at(n_agents=64, arena_half_width=4, disturbance=0.05).uses_broad_phase
+
+
+@functools.cache
+def pair_comparison(safety: str):
+    return comparison(
+        CarWorld(
+            n_agents=3,
+            n_obstacles=1,
+            backup_policy="planned",
+            broad_phase="on",
+            safety=safety,  # type: ignore[arg-type]
+        )
+    )
+
+
+@jax.jit
+def _stopping(start: CarState) -> broad_phase.Tracks:
+    w = CarWorld(n_agents=3, n_obstacles=1, backup_policy="planned", broad_phase="on")
+    return broad_phase.trajectories(w, start, w.backup(start), w.recovery_horizon)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("safety", MODES)
+def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
+    """Cars at rest and cars stopping on their plans (either lock, or straight) next to a car
+    at rest, where they stop a float32 ulp inside and outside the contact distance and the
+    broad phase's cut-off (clearance + slack), apart along x and along y: same decisions."""
+    w = CarWorld(n_agents=3, n_obstacles=1, backup_policy="planned", broad_phase="on")
+    clear = w.agent_clearance
+    slack = float(broad_phase_slack(jnp.float32(3.0)))
+    lock = np.float32(w.max_steer)
+    states = []
+    for gap in (clear, clear + slack):
+        for ulps in (-2, 0, 2):
+            d = float(np.float32(gap) + ulps * np.spacing(np.float32(gap)))
+            for v, head, plan in ((0.0, 0.0, 0.0), (0.5, math.pi, lock), (1.0, 0.5, -lock)):
+                for axis in (0, 1):
+                    agents = np.array(
+                        [[0, 0, 0, 0], [d, 0, v, head], [-1.5, 1.5, 0, 0]], np.float32
+                    )
+                    if axis:
+                        agents[1] = [0, d, v, head + math.pi / 2]
+                    memory = jnp.asarray([0.0, plan, 0.0], jnp.float32)
+                    if v:  # start car 1 back so that it stops where it would have stood
+                        start = dataclasses.replace(
+                            w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]]), steer=memory
+                        )
+                        tracks = _stopping(start)
+                        agents[1, 0] -= float(tracks.x[0, 1, -1] - tracks.x[0, 1, 0])
+                        agents[1, 1] -= float(tracks.y[0, 1, -1] - tracks.y[0, 1, 0])
+                    s = w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]])
+                    states.append(dataclasses.replace(s, steer=memory))
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    proposals = jnp.tile(jnp.asarray([1.0, 0.3], jnp.float32), (len(states), 3, 1))
+    fast, slow, complete, _ = pair_comparison(safety)(batch, proposals)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(fast, f), getattr(slow, f), err_msg=f)
+    assert np.asarray(complete).all()
+    assert 0 < np.asarray(fast.recoverable).mean() < 1
