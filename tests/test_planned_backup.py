@@ -85,11 +85,10 @@ def _planned_both_ways(states: CarState) -> tuple[jax.Array, jax.Array, jax.Arra
 
 @pytest.mark.slow
 def test_the_plans_listed_pairs_give_the_every_pair_plan() -> None:
-    """At N + M >= PLAN_GRID_MIN_OBJECTS the plan reads a sort-and-sweep's pair list: the same
+    """From N + M = PLAN_GRID_MIN_OBJECTS the plan reads a sort-and-sweep's pair list: the same
     plan as the every-pair test on random starts with random headings, and on cars placed a
     float32 ulp inside and outside the radius of their neighbours (along x and along y)."""
     w = world(160)
-    assert w.n_agents + w.n_obstacles >= backups.PLAN_GRID_MIN_OBJECTS
     starts = jax.vmap(w.reset)(jax.random.split(jax.random.key(5), 24))
     r = np.float32(w.plan_radius)
     edge = np.asarray(starts.agents).copy()
@@ -109,8 +108,8 @@ def test_the_plans_listed_pairs_give_the_every_pair_plan() -> None:
 
 @pytest.mark.slow
 def test_an_overflowing_plan_list_falls_back_to_the_every_pair_plan() -> None:
-    """Every car and obstacle inside one radius: the list overflows, and `planned_steer`
-    (the step's plan) is the every-pair one."""
+    """Every car and obstacle inside one radius: the list overflows, and the plan of the
+    sort-and-sweep path (`planned_steer` from PLAN_GRID_MIN_OBJECTS) is the every-pair one."""
     w = world(160)
     rng = np.random.default_rng(0)
     s = w.reset(jax.random.key(1))
@@ -121,7 +120,8 @@ def test_an_overflowing_plan_list_falls_back_to_the_every_pair_plan() -> None:
         np.asarray(a[0]) for a in _planned_both_ways(jax.tree.map(lambda x: x[None], crowded))
     )
     assert not complete
-    np.testing.assert_array_equal(np.asarray(backups.planned_steer(w, crowded)), dense)
+    swept = backups.steer_away_swept(w, crowded, w.plan_radius)
+    np.testing.assert_array_equal(np.asarray(swept), dense)
 
 
 @jax.jit

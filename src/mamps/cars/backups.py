@@ -314,9 +314,10 @@ def swerve_steer(world: CarWorld, state: CarState) -> Array:
     return steer_away(world, state, None)
 
 
-PLAN_GRID_MIN_OBJECTS = 256
+PLAN_GRID_MIN_OBJECTS = 512
 """Objects (N + M) from which `planned_steer` finds the neighbours within the plan's radius
-with a sort-and-sweep (`mamps.geometry.sweep_pairs`) instead of testing every pair."""
+with a sort-and-sweep (`mamps.geometry.sweep_pairs`) instead of testing every pair (at the
+4A4O density the two take the same time at 512 objects, and the sweep 2.4x less at 2,048)."""
 
 
 def planned_steer(world: CarWorld, state: CarState) -> Array:
@@ -329,10 +330,13 @@ def planned_steer(world: CarWorld, state: CarState) -> Array:
     """
     if world.n_agents + world.n_obstacles < PLAN_GRID_MIN_OBJECTS:
         return steer_away(world, state, world.plan_radius)
-    steer, complete = steer_away_listed(world, state, world.plan_radius)
-    return jax.lax.cond(
-        complete, lambda: steer, lambda: steer_away(world, state, world.plan_radius)
-    )
+    return steer_away_swept(world, state, world.plan_radius)
+
+
+def steer_away_swept(world: CarWorld, state: CarState, radius: float) -> Array:
+    """`steer_away_listed`'s plan, or `steer_away`'s where the pair list overflowed."""
+    steer, complete = steer_away_listed(world, state, radius)
+    return jax.lax.cond(complete, lambda: steer, lambda: steer_away(world, state, radius))
 
 
 def steer_away(world: CarWorld, state: CarState, radius: float | None) -> Array:
