@@ -260,9 +260,18 @@ class Planned:
         return stopping_bounds(world, speeds, *self.braking_profile(world))
 
     def next_memory(self, world: CarWorld, state: CarState, accel: Array, steer: Array) -> Array:
-        """The plan kept where the step executed this backup's action, else `plan(state)`."""
+        """The plan kept where the step executed this backup's action, else `plan(state)`.
+
+        A step where every car executed it (every step of a backup rollout) skips the plan:
+        one `lax.cond` (both branches run under `vmap`, with the same result).
+        """
         held = executed_backup(world, state, accel, steer)
-        return jnp.where(held, steering_memory(state), self.plan(world, state))
+        memory = steering_memory(state)
+        return jax.lax.cond(
+            jnp.all(held),
+            lambda: memory,
+            lambda: jnp.where(held, memory, self.plan(world, state)),
+        )
 
     def trusted(self, world: CarWorld, state: CarState) -> None:
         """None: its actions read each car's speed and plan, never the positions."""
