@@ -179,24 +179,27 @@ def check_configuration(
 
     An agent with a non-finite proposed action is simulated with its backup action and, where
     b keeps it learned, reported irrecoverable. With `run` (a bool array) False, the checks
-    are skipped and every agent reads irrecoverable: the executed step's check is a loop of
+    are skipped and every agent reads irrecoverable: the step and its check are a loop of
     at most one iteration and the rollout then has no undecided agent, so a skipped check
-    costs one `step`, also where `run` is batched under `vmap` (where `lax.cond` would run
+    costs nothing, also where `run` is batched under `vmap` (where `lax.cond` would run
     both branches).
     """
     learned = use_learned & finite
     actions = jnp.where(learned[:, None], proposed, backup)
-    nxt = system.step(state, actions)
     if run is None:
+        nxt = system.step(state, actions)
         ok, ok_stable = step_checks(system, state, nxt)
     else:
         none = jnp.zeros(system.n_agents, bool)
 
-        def first(c: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
-            return (jnp.asarray(True), *step_checks(system, state, nxt))
+        def first(c: tuple[Array, State, Array, Array]) -> tuple[Array, State, Array, Array]:
+            # the step reads the carry (`state` on the one iteration), not `state` itself:
+            # XLA hoists loop-invariant work out of a loop, which would run it unskipped
+            stepped = system.step(c[1], actions)
+            return (jnp.asarray(True), stepped, *step_checks(system, c[1], stepped))
 
-        _, ok, ok_stable = jax.lax.while_loop(
-            lambda c: run & ~c[0], first, (jnp.asarray(False), none, none)
+        _, nxt, ok, ok_stable = jax.lax.while_loop(
+            lambda c: run & ~c[0], first, (jnp.asarray(False), state, none, none)
         )
     eta = _rollout(system, nxt, ok, ok_stable, horizon)
     return eta & (finite | ~use_learned)
