@@ -87,11 +87,27 @@ def comparison(w: CarWorld) -> Callable[[CarState, jax.Array], tuple[Decisions, 
     run = jax.jit(lambda s, p: jax.lax.map(lambda a: one(*a), (s, p)))  # compiles 1.5x faster
 
     def compare(states: CarState, proposed: jax.Array) -> tuple[Decisions, Decisions]:
-        a, b, done = run(states, proposed)
-        got = {f: np.asarray(getattr(a, f)) for f in FIELDS} | {"complete": np.asarray(done)}
-        return got, {f: np.asarray(getattr(b, f)) for f in FIELDS}
+        count = proposed.shape[0]
+        blocks = [
+            run(*jax.tree.map(lambda x, k=k: block(x, k), (states, proposed)))
+            for k in range(0, count, BLOCK)
+        ]
+        a, b, done = jax.tree.map(lambda *x: np.concatenate(x)[:count], *blocks)
+        got = {f: getattr(a, f) for f in FIELDS} | {"complete": done}
+        return got, {f: getattr(b, f) for f in FIELDS}
 
     return compare
+
+
+BLOCK = 50
+"""States per call of a comparison: every batch of a world, whatever its size, runs through the
+one program compiled for a block of this many (the last block padded by repeating a state)."""
+
+
+def block(x: jax.Array, start: int) -> jax.Array:
+    """Rows [start, start + BLOCK) of `x`, its last row repeated past its end."""
+    rows = np.minimum(np.arange(start, start + BLOCK), x.shape[0] - 1)
+    return jnp.asarray(x)[rows]
 
 
 def fast_path(w: CarWorld, s: CarState, proposed: jax.Array) -> jax.Array:
@@ -110,9 +126,18 @@ CROWDED = {n: pytest.mark.xdist_group(f"crowded_{n}") for n in STATES}
 10 s) and the compiled comparisons of world(n): one worker runs them, so each compiles once."""
 
 
+CROWDED_CASES = [
+    pytest.param(n, safety, marks=CROWDED[n])
+    for n in STATES
+    for safety in MODES
+    if n < 256 or safety == "swept"
+]
+"""Both safety modes at 16 and 64 cars; at 256 (more pairs and wide rows, the same code) the
+swept mode only."""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("safety", MODES)
-@pytest.mark.parametrize("n", [pytest.param(n, marks=CROWDED[n]) for n in STATES])
+@pytest.mark.parametrize(("n", "safety"), CROWDED_CASES)
 def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety: str) -> None:
     states, proposed = crowded_states(n, STATES[n])
     fast, slow = comparison(world(n, safety))(states, proposed)
@@ -129,8 +154,9 @@ def test_broad_phase_decides_as_the_dense_test_on_crowded_states(n: int, safety:
 def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety: str) -> None:
     """NaN and infinite proposals (the shield simulates the backup for those agents and
     reports them irrecoverable where b keeps them learned): same decisions."""
-    states, proposed = crowded_states(64, STATES[64])  # all of them: the compiled comparison
-    broken = np.array(proposed)  # of the crowded test serves (the same shapes)
+    states, proposed = crowded_states(64, STATES[64])
+    states, proposed = jax.tree.map(lambda x: x[: 2 * BLOCK], (states, proposed))
+    broken = np.array(proposed)
     rng = np.random.default_rng(1)
     broken[rng.random(broken.shape[:2]) < 0.1] = np.nan
     broken[rng.random(broken.shape[:2]) < 0.05, 1] = np.inf
@@ -140,28 +166,30 @@ def test_broad_phase_decides_as_the_dense_test_with_non_finite_proposals(safety:
     assert not fast["use_learned"][np.isnan(broken).any(-1)].any()
 
 
-def pair_world(safety: str) -> CarWorld:
-    return CarWorld(
-        n_agents=3,
-        n_obstacles=1,
-        backup_policy="brake",
-        broad_phase="on",
-        safety=safety,  # type: ignore[arg-type]
-    )
-
-
 @functools.partial(jax.jit, static_argnums=0)
 def stopping(w: CarWorld, start: CarState) -> broad_phase.Tracks:
     return broad_phase.trajectories(w, start, w.backup(start), w.recovery_horizon)
 
 
+def pair_state(w: CarWorld, pair: np.ndarray) -> CarState:
+    """Cars 0 and 1 as `pair` gives them; the other cars and the obstacles at rest in two rows
+    far from them and 1 apart, beyond every cut-off."""
+    n, m = w.n_agents, w.n_obstacles
+    rest = np.zeros((n - 2, 4), np.float32)
+    rest[:, 0], rest[:, 1] = -2.0 - np.arange(n - 2), 2.0
+    obstacles = np.stack([2.0 + np.arange(m), np.full(m, -2.0)], -1)
+    return w.make_state(np.concatenate([pair, rest]), np.zeros((n, 2)), obstacles)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("safety", MODES)
-def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
+@pytest.mark.parametrize("n", [pytest.param(16, marks=CROWDED[16])])
+def test_pairs_at_the_edges_of_the_cut_off(n: int, safety: str) -> None:
     """Cars at rest and cars braking into each other, a float32 ulp inside and outside the
     contact distance and the broad phase's cut-off (clearance + slack), apart along x and
-    along y (across the sweep's strips): same decisions."""
-    w = pair_world(safety)
+    along y (across the sweep's strips): same decisions. In the crowded test's world (its
+    compiled comparison), the other cars and the obstacles far away."""
+    w = world(n, safety)
     clear = w.agent_clearance
     slack = float(broad_phase_slack(jnp.float32(3.0)))
     states, proposals = [], []
@@ -171,24 +199,23 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
             for v, head in ((0.0, 0.0), (0.5, 0.0), (0.5, math.pi), (1.0, math.pi / 2)):
                 for axis in (0, 1):
                     # car 0 at the origin; car 1 at distance d along the axis (after braking
-                    # from v, car 1 sits where its stopping point is d from car 0); car 2
-                    # and the obstacle far
-                    agents = np.array(
-                        [[0, 0, 0, 0], [d, 0, v, head], [-1.5, 1.5, 0, 0]], np.float32
-                    )
+                    # from v, car 1 sits where its stopping point is d from car 0)
+                    pair = np.array([[0, 0, 0, 0], [d, 0, v, head]], np.float32)
                     if axis:
-                        agents[1] = [0, d, v, head + math.pi / 2]
+                        pair[1] = [0, d, v, head + math.pi / 2]
                     if v:  # start car 1 back so that it stops where it would have stood
-                        start = w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]])
-                        tracks = stopping(w, start)
-                        agents[1, 0] -= float(tracks.x[0, 1, -1] - tracks.x[0, 1, 0])
-                        agents[1, 1] -= float(tracks.y[0, 1, -1] - tracks.y[0, 1, 0])
-                    states.append(w.make_state(agents, np.zeros((3, 2)), [[1.5, -1.5]]))
-                    proposals.append(np.tile([1.0, 0.3], (3, 1)).astype(np.float32))
+                        tracks = stopping(w, pair_state(w, pair))
+                        pair[1, 0] -= float(tracks.x[0, 1, -1] - tracks.x[0, 1, 0])
+                        pair[1, 1] -= float(tracks.y[0, 1, -1] - tracks.y[0, 1, 0])
+                    states.append(pair_state(w, pair))
+                    proposals.append(np.tile([1.0, 0.3], (n, 1)).astype(np.float32))
     batch = jax.tree.map(lambda *x: jnp.stack(x), *states)
     fast, slow = comparison(w)(batch, jnp.asarray(np.stack(proposals)))
     assert_same(fast, slow)
     assert fast["complete"].all()
+    # the pair is at the edge: car 1 is unsafe, or recoverable only on the backup, in some
+    # of the states and not in others
+    assert not fast["use_learned"][:, 1].all() and fast["use_learned"][:, 1].any()
 
 
 @pytest.mark.slow
@@ -196,7 +223,7 @@ def test_pairs_at_the_edges_of_the_cut_off(safety: str) -> None:
 @pytest.mark.parametrize("safety", MODES)
 def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> None:
     states, proposed = crowded_states(64, STATES[64])
-    few, proposed = jax.tree.map(lambda x: x[:48], states), proposed[:48]
+    few, proposed = jax.tree.map(lambda x: x[:BLOCK], (states, proposed))
     tiny = dataclasses.replace(world(64, safety), pair_capacity=3)
     fast, slow = comparison(tiny)(few, proposed)
     assert not fast["complete"].any()  # three slots never suffice here
@@ -207,7 +234,7 @@ def test_overflowing_the_pair_list_falls_back_to_the_dense_test(safety: str) -> 
 @CROWDED[64]
 def test_overflowing_the_sweep_falls_back_to_the_dense_test() -> None:
     """Every car fast and crowded: the wide rows overflow; decisions stay exact."""
-    w, count = world(64), STATES[64]  # the crowded test's shapes: its compiled comparison
+    w, count = world(64), BLOCK
     starts = jax.vmap(w.reset)(jax.random.split(jax.random.key(3), count))
     states = eqx.tree_at(lambda s: s.agents, starts, starts.agents.at[..., 2].set(w.max_speed))
     fast, slow = comparison(w)(states, jnp.ones((count, 64, 2)))
