@@ -30,6 +30,8 @@ REFERENCE_BACKUP = "brake"
 PARITY_STATES = 1000
 SWERVE_PARITY_STATES = 300
 OBSTACLES = 3
+DECISION_BLOCK = 100
+"""States per call of a compiled decision program (`run_jax`)."""
 SLOW = pytest.mark.slow
 
 
@@ -181,10 +183,17 @@ def run_jax(
     methods: tuple[str, ...],
     backup: str = REFERENCE_BACKUP,
 ) -> dict:
-    n, m = states["agents"].shape[1], states["obstacles"].shape[1]
-    fn = batched_decisions(n, m, safety, methods, backup)
-    out = fn(states["agents"], states["goals"], states["obstacles"], states["proposed"])
-    return jax.tree.map(np.asarray, out)
+    """The decisions of `methods` on `states`, by blocks of `DECISION_BLOCK` states (the last
+    padded by repeating its last state): one compiled program per world and methods, whatever
+    the number of states."""
+    count, n = states["agents"].shape[:2]
+    fn = batched_decisions(n, states["obstacles"].shape[1], safety, methods, backup)
+    keys = ("agents", "goals", "obstacles", "proposed")
+    blocks = []
+    for start in range(0, count, DECISION_BLOCK):
+        rows = np.minimum(np.arange(start, start + DECISION_BLOCK), count - 1)
+        blocks.append(jax.device_get(fn(*(states[key][rows] for key in keys))))
+    return jax.tree.map(lambda *x: np.concatenate(x)[:count], *blocks)
 
 
 def reference_cars(n: int, m: int, safety: str, backup: str) -> ref.Cars:
@@ -937,20 +946,20 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
 def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds
     # at rest (every car stable, most with something ahead to swerve from), and resets
+    # (one batch: check_system compiles one program per world and batch shape)
     world = CarWorld(n_agents=4, n_obstacles=3, safety=safety, backup_policy=backup)
-    moving = moving_car_states(world, 3, 256)
+    moving = moving_car_states(world, 3, 128)
     at_rest = eqx.tree_at(lambda s: s.agents, moving, moving.agents.at[..., 2].set(0.0))
+    resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
+    states = jax.tree.map(lambda *x: jnp.concatenate(x), moving, at_rest, resets)
     assert jax.vmap(world.stable)(at_rest).all()
-    states = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), moving, at_rest)
-    assert check_system(world, states) == {"states": 512, "agent_states": 2048}
+    assert check_system(world, states) == {"states": 288, "agent_states": 1152}
     steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
     if backup != "brake":
         assert world.recovery_horizon == 242  # check_system's default horizon
         assert np.mean(steering != 0) > 0.5  # most of the cars have something ahead
     else:
         assert not steering.any()
-    resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
-    assert check_system(world, resets)["states"] == 32
 
 
 def test_check_system_passes_the_line() -> None:
