@@ -11,6 +11,7 @@ beyond 16 neighbours) and no early decision.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -84,29 +85,29 @@ def state_of(world: CarWorld, agents: np.ndarray, obstacles: np.ndarray) -> CarS
 # ----------------------------------------------------------------------------- states
 
 
-def episode_states(
-    world: CarWorld, policy: str, episodes: int, every: int, seed: int
-) -> tuple[CarState, jax.Array]:
-    """(states, proposed) from MAMPS-shielded episodes, every `every` steps from step 10.
+README_EPISODES, ROAM_EPISODES = 2, 8
 
-    "readme": the README's full-throttle policy [1.0, 0.3]; "roam": acceleration uniform in
-    [-0.5, 1], steering N(0, 0.3), proposals 1.5x beyond the action box on a tenth of the cars.
-    """
+
+@functools.cache
+def shielded_episodes(world: CarWorld) -> tuple[CarState, jax.Array]:
+    """(states, proposed) of every step of MAMPS-shielded episodes: `README_EPISODES` of the
+    README's full-throttle policy [1.0, 0.3] (seed 0), then `ROAM_EPISODES` of "roam"
+    (seed 1): acceleration uniform in [-0.5, 1], steering N(0, 0.3), proposals 1.5x beyond
+    the action box on a tenth of the cars. One program per world (the policy traced)."""
     shield = Shield(world, "mamps")
     n = world.n_agents
 
-    def propose(state: CarState, key: jax.Array) -> jax.Array:
-        if policy == "readme":
-            return jnp.tile(jnp.array([1.0, 0.3], F32), (n, 1))
+    def propose(state: CarState, key: jax.Array, readme: jax.Array) -> jax.Array:
         k1, k2, k3 = jax.random.split(key, 3)
         accel = jax.random.uniform(k1, (n,), minval=-0.5, maxval=1.0)
         act = jnp.stack([accel, 0.3 * jax.random.normal(k2, (n,))], axis=-1)
         wild = jax.random.uniform(k3, (n, 1)) < 0.1
-        return jnp.where(wild, 1.5 * jnp.sign(act) * jnp.array([1.0, 0.8]), act)
+        roam = jnp.where(wild, 1.5 * jnp.sign(act) * jnp.array([1.0, 0.8]), act)
+        return jnp.where(readme, jnp.tile(jnp.array([1.0, 0.3], F32), (n, 1)), roam)
 
-    def run(key: jax.Array) -> tuple[CarState, jax.Array]:
+    def run(key: jax.Array, readme: jax.Array) -> tuple[CarState, jax.Array]:
         def body(state: CarState, k: jax.Array) -> tuple[CarState, tuple[CarState, jax.Array]]:
-            proposed = propose(state, k)
+            proposed = propose(state, k, readme)
             actions, _ = shield(state, proposed)
             return world.step(state, actions), (state, proposed)
 
@@ -114,10 +115,22 @@ def episode_states(
         _, out = jax.lax.scan(body, world.reset(keys[0]), keys[1:])
         return out
 
-    keys = jax.random.split(jax.random.key(seed), episodes)
-    states, proposed = jax.jit(jax.vmap(run))(keys)
+    keys = jnp.concatenate(
+        [jax.random.split(jax.random.key(0), README_EPISODES),
+         jax.random.split(jax.random.key(1), ROAM_EPISODES)]
+    )  # fmt: skip
+    readme = jnp.arange(README_EPISODES + ROAM_EPISODES) < README_EPISODES
+    return jax.jit(jax.vmap(run))(keys, readme)
+
+
+def episode_states(world: CarWorld, policy: str, every: int) -> tuple[CarState, jax.Array]:
+    """(states, proposed) of `shielded_episodes` under `policy` ("readme" or "roam"), every
+    `every` steps from step 10."""
+    episodes = slice(0, README_EPISODES) if policy == "readme" else slice(README_EPISODES, None)
     pick = slice(10, world.episode_steps, every)
-    return jax.tree.map(lambda x: x[:, pick].reshape(-1, *x.shape[2:]), (states, proposed))
+    return jax.tree.map(
+        lambda x: x[episodes, pick].reshape(-1, *x.shape[2:]), shielded_episodes(world)
+    )
 
 
 def crowded_states(world: CarWorld, count: int, seed: int) -> tuple[CarState, jax.Array]:
@@ -163,8 +176,10 @@ def assert_same_decisions(world: CarWorld, method: str, states: CarState, propos
     return fast
 
 
+DEFAULT_4A4O = pytest.mark.xdist_group("fast_paths_4a4o")
+"""The tests that share `shielded_episodes` of the default 4A4O world (one worker runs them)."""
 SETTINGS = [
-    ("swept", "swerve", 4, 4, ("mamps", "naive")),
+    pytest.param("swept", "swerve", 4, 4, ("mamps", "naive"), marks=DEFAULT_4A4O),
     ("sampled", "brake", 3, 3, ("mamps", "exact")),
     pytest.param("swept", "swerve", 8, 4, ("mamps",), marks=pytest.mark.slow),
 ]
@@ -179,8 +194,8 @@ def test_fast_paths_decide_as_the_plain_rollout_on_mid_episode_states(
     world = CarWorld(
         n_agents=n, n_obstacles=m, arena_half_width=half, safety=safety, backup_policy=backup
     )  # type: ignore[arg-type]
-    readme = episode_states(world, "readme", episodes=2, every=3, seed=0)
-    roam = episode_states(world, "roam", episodes=8, every=10, seed=1)
+    readme = episode_states(world, "readme", every=3)
+    roam = episode_states(world, "roam", every=10)
     crowd = crowded_states(world, 300, seed=2)
     states, proposed = jax.tree.map(lambda *x: jnp.concatenate(x), readme, roam, crowd)
     for method in methods:
@@ -191,9 +206,10 @@ def test_fast_paths_decide_as_the_plain_rollout_on_mid_episode_states(
 
 
 @pytest.mark.slow
+@DEFAULT_4A4O
 def test_the_early_decision_ends_rollouts_sooner_on_the_readme_loop() -> None:
     world = CarWorld(n_agents=4, n_obstacles=4)
-    states, proposed = episode_states(world, "readme", episodes=2, every=5, seed=0)
+    states, proposed = episode_states(world, "readme", every=5)
 
     @jax.jit
     @jax.vmap
