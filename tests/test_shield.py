@@ -53,11 +53,12 @@ def modes_and_backups(
     ]
 
 
-THEOREM_CASES = [(n, b) for b in STATELESS_BACKUPS for n in (2, 3, 4, 8)] + [
+THEOREM_CASES = [(n, b) for b in STATELESS_BACKUPS for n in (2, 4, 8)] + [
     (4, "committed"),
     (4, "planned"),
 ]
-"""(N, backup) of the Theorem 1 episodes (the backups with a memory at N = 4 only)."""
+"""(N, backup) of the Theorem 1 episodes (the backups with a memory at N = 4 only): each is
+one compiled program; the parity tests cover N = 3 and 6 decision by decision."""
 
 
 # --------------------------------------------------------------------------- random states
