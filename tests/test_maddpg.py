@@ -384,21 +384,18 @@ def _refused(capsys, args: list[str]) -> str:
     return err
 
 
+TRAIN_1A0O = ["train", "--agents", "1", "--obstacles", "0", "--no-progress", "--eval-episodes", "2"]
+WEIGHTS = ["--collision-weight", "5", "--bonus-radius", "0.1"]
+"""The two CLI training tests train the same world with the same trainer (one xdist group):
+its programs compile once."""
+CLI_TRAIN = pytest.mark.xdist_group("cli_train_1a0o")
+
+
 @pytest.mark.slow
+@CLI_TRAIN
 def test_cli_train_resume_and_refusal(tmp_path, capsys):
     out = tmp_path / "cli"
-    args = [
-        "train",
-        "--agents",
-        "1",
-        "--obstacles",
-        "0",
-        "--out",
-        str(out),
-        "--no-progress",
-        "--eval-episodes",
-        "4",
-    ]
+    args = [*TRAIN_1A0O, *WEIGHTS, "--out", str(out)]
     main([*args, "--steps", "1024"])
     for name in (
         "config.json",
@@ -436,11 +433,11 @@ def test_cli_train_resume_and_refusal(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@CLI_TRAIN
 def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "--agents", "1", "--obstacles", "0", "--out", str(out), "--no-progress"]
-    args += ["--eval-episodes", "2", "--steps", "512"]
-    main([*args, "--collision-weight", "5", "--bonus-radius", "0.1"])
+    args = [*TRAIN_1A0O, "--out", str(out), "--steps", "512"]
+    main([*args, *WEIGHTS])
     world = json.loads((out / "config.json").read_text())["world"]
     assert (world["collision_weight"], world["bonus_radius"], world["bonus_weight"]) == (5, 0.1, 1)
     err = _refused(capsys, [*args, "--resume"])  # resuming needs the same world
