@@ -815,14 +815,15 @@ def test_shield_actions_is_the_first_output_under_jit_vmap_and_scan() -> None:
 
 
 def test_shield_is_jittable_and_vmappable_over_states() -> None:
+    # the batch shape of the test above: its compiled program serves
     world = CarWorld(n_agents=3)
     sh = Shield(world)
-    keys = jax.random.split(jax.random.key(0), 5)
+    keys = jax.random.split(jax.random.key(0), 4)
     states = jax.vmap(world.reset)(keys)
-    proposed = jnp.ones((5, 3, 2))
+    proposed = jnp.ones((4, 3, 2))
     actions, info = jax.jit(jax.vmap(sh))(states, proposed)
-    assert actions.shape == (5, 3, 2) and info.use_learned.shape == (5, 3)
-    assert info.certified.shape == (5,) and info.iterations.dtype == jnp.int32
+    assert actions.shape == (4, 3, 2) and info.use_learned.shape == (4, 3)
+    assert info.certified.shape == (4,) and info.iterations.dtype == jnp.int32
     one, one_info = jax.jit(sh)(jax.tree.map(lambda x: x[2], states), proposed[2])
     np.testing.assert_array_equal(one, actions[2])
     np.testing.assert_array_equal(one_info.use_learned, info.use_learned[2])
