@@ -58,23 +58,19 @@ def robust_episodes(backup: str, mode: str, disturbance: float, policy: str):
 @pytest.fixture(scope="module")
 def moving_states() -> CarState:
     """96 mid-episode 4A4O states (16 episodes x 6 times) of the adversarial policy under
-    robust MAMPS with random slips (D = 0.1): cars in motion among each other."""
-    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy="brake", disturbance=0.1)
-    runs = run_episodes(
-        world,
-        baselines.adversarial_policy(world),
-        Shield(world, method="mamps"),
-        episode_keys(3, 16),
-        steps=60,
-        disturb=random_slip(world),
-    )
-    agents = runs.steps.agents[:, 9::10].reshape(-1, 4, 4)
+    robust MAMPS with random slips (D = 0.1): cars in motion among each other. The episodes
+    are those of the robust Theorem 1 test's brake case (its compiled program), 8 at a time."""
+    run = robust_episodes("brake", "random", 0.1, "adversarial")
+    halves = [run(episode_keys(seed, 8)) for seed in (3, 4)]
+    agents = np.concatenate([h.steps.agents[:, 19::20] for h in halves]).reshape(-1, 4, 4)
+    start = jax.tree.map(lambda *x: np.concatenate(x), *(h.start for h in halves))
     count = agents.shape[0]
+    assert count == 96
     assert np.mean(agents[..., 2] > 0.2) > 0.15  # cars in motion: the rollouts are long
     return CarState(
         agents=jnp.asarray(agents),
-        goals=jnp.asarray(np.repeat(runs.start.goals, 6, axis=0)),
-        obstacles=jnp.asarray(np.repeat(runs.start.obstacles, 6, axis=0)),
+        goals=jnp.asarray(np.repeat(start.goals, 6, axis=0)),
+        obstacles=jnp.asarray(np.repeat(start.obstacles, 6, axis=0)),
         t=jnp.zeros(count, jnp.int32),
         invalid_action=jnp.zeros(agents.shape[:2], bool),
     )
