@@ -28,9 +28,10 @@ class CarState:
     t: Array  # () int32: steps taken since reset
     invalid_action: Array  # (N,) bool: agent i sent a non-finite action on the last step
     slip: Array  # (N,) float32: bound on the distance of car i from (x, y) (0: known exactly)
-    steer: Array | None  # (N,) float32: car i's steering on its last step where that step
-    # executed the backup's action, else 0 (and after a reset); kept only by a world whose
-    # backup reads it (backup_policy="committed"), else None
+    steer: Array | None  # (N,) float32: the backup's memory, kept only by a world whose
+    # backup reads it, else None. "committed": car i's steering on its last step where that
+    # step executed the backup's action, else 0 (and after a reset); "planned": car i's plan
+    # (-max_steer, 0 or +max_steer; 0 after a reset)
 
     def __init__(
         self,
