@@ -107,8 +107,9 @@ class Cars:
         brake = np.broadcast_to(np.array([-self.max_accel, 0.0], F32), shape)
         if self.backup_policy == "brake":
             return brake
-        if self.backup_policy == "planned":  # the plan in the fifth column
-            steer = agents[..., 4].astype(F32)
+        if self.backup_policy == "planned":  # the plan in the fifth column, within the lock
+            plan = np.where(np.isfinite(agents[..., 4]), agents[..., 4], F32(0))
+            steer = np.clip(plan, F32(-self.max_steer), F32(self.max_steer)).astype(F32)
         else:
             assert self.backup_policy in ("swerve", "committed") and obstacles is not None
             steer = self.steer_away(agents, obstacles, None)

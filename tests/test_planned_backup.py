@@ -55,6 +55,9 @@ def test_the_memory_holds_the_plan_on_the_backup_and_plans_from_the_state_before
     assert after.steer[0] == backups.planned_steer(w, nxt)[0]
     with pytest.raises(ValueError, match="steering memory"):
         w.backup(dataclasses.replace(nxt, steer=None))
+    # a plan from outside (NaN, beyond the lock) gives finite actions within the limits
+    odd = dataclasses.replace(nxt, steer=jnp.asarray([jnp.nan, 3.0, -3.0, 0.1], jnp.float32))
+    np.testing.assert_array_equal(w.backup(odd)[:, 1], np.float32([0.0, lock, -lock, 0.1]))
 
 
 def test_the_plan_reads_only_what_is_ahead_within_its_radius() -> None:

@@ -244,8 +244,13 @@ class Planned:
         return planned_steer(world, state)
 
     def actions(self, world: CarWorld, state: CarState) -> Array:
-        """The plan's steering, braking as the swerve does."""
-        steer = steering_memory(state)
+        """The plan's steering, braking as the swerve does.
+
+        The plan is clipped to the lock, and a non-finite one steers straight.
+        """
+        memory = steering_memory(state)
+        lock = F32(world.max_steer)
+        steer = jnp.clip(jnp.where(jnp.isfinite(memory), memory, F32(0)), -lock, lock)
         gentle = (steer != 0) & (state.speeds <= F32(world.swerve_slow_speed))
         decel = F32(world.max_accel * world.swerve_decel_fraction)
         accel = jnp.where(gentle, -decel, -F32(world.max_accel))
