@@ -185,7 +185,7 @@ class Swerve:
         """No memory: the state's (None)."""
         return state.steer
 
-    def trusted(self, world: CarWorld, state: CarState) -> Array:
+    def trusted(self, world: CarWorld, state: CarState) -> Array | None:
         """Its steering is determined within the slips, or the car is clear whatever it steers."""
         return robust.swerve_determined(world, state) | robust.clear_whatever_it_steers(
             world, state
@@ -216,7 +216,7 @@ class Committed(Swerve):
         return super().trusted(world, state) | committed(world, state)
 
 
-class Planned:
+class Planned(Swerve):
     """Steer as planned before the step, hold it to rest: the swerve whose rollouts are per car.
 
     Each step of the world writes every car's plan into the state (`CarState.steer`): a car
@@ -243,26 +243,15 @@ class Planned:
         """(N,) each car's plan from `state`: -max_steer, 0 or +max_steer (`planned_steer`)."""
         return planned_steer(world, state)
 
-    def actions(self, world: CarWorld, state: CarState) -> Array:
-        """The plan's steering, braking as the swerve does.
+    def steer(self, world: CarWorld, state: CarState) -> Array:
+        """(N,) the plan, clipped to the lock (a non-finite one: straight).
 
-        The plan is clipped to the lock, and a non-finite one steers straight.
+        The swerve's `actions` brake by it: gently at or below `swerve_slow_speed` while it
+        steers.
         """
         memory = steering_memory(state)
         lock = F32(world.max_steer)
-        steer = jnp.clip(jnp.where(jnp.isfinite(memory), memory, F32(0)), -lock, lock)
-        gentle = (steer != 0) & (state.speeds <= F32(world.swerve_slow_speed))
-        decel = F32(world.max_accel * world.swerve_decel_fraction)
-        accel = jnp.where(gentle, -decel, -F32(world.max_accel))
-        return jnp.stack([accel, steer], axis=-1)
-
-    def braking_profile(self, world: CarWorld) -> tuple[float, float]:
-        """The swerve's: (`swerve_slow_speed`, `swerve_decel_fraction`)."""
-        return world.swerve_slow_speed, world.swerve_decel_fraction
-
-    def stopping_bounds(self, world: CarWorld, speeds: Array) -> tuple[Array, Array]:
-        """`stopping_bounds` of its slowest profile, whatever it steers."""
-        return stopping_bounds(world, speeds, *self.braking_profile(world))
+        return jnp.clip(jnp.where(jnp.isfinite(memory), memory, F32(0)), -lock, lock)
 
     def next_memory(self, world: CarWorld, state: CarState, accel: Array, steer: Array) -> Array:
         """The plan kept where the step executed this backup's action, else `plan(state)`.
