@@ -187,9 +187,12 @@ class Swerve:
 
     def trusted(self, world: CarWorld, state: CarState) -> Array | None:
         """Its steering is determined within the slips, or the car is clear whatever it steers."""
-        return robust.swerve_determined(world, state) | robust.clear_whatever_it_steers(
-            world, state
-        )
+        return swerve_trusted(world, state)
+
+
+def swerve_trusted(world: CarWorld, state: CarState) -> Array:
+    """bool[N]: `Swerve.trusted`'s rule."""
+    return robust.swerve_determined(world, state) | robust.clear_whatever_it_steers(world, state)
 
 
 class Committed(Swerve):
@@ -213,7 +216,7 @@ class Committed(Swerve):
 
     def trusted(self, world: CarWorld, state: CarState) -> Array:
         """The swerve's rule, or the steering is the memory's."""
-        return super().trusted(world, state) | committed(world, state)
+        return swerve_trusted(world, state) | committed(world, state)
 
 
 class Planned(Swerve):
