@@ -308,7 +308,7 @@ def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsy
         assert header.world_config() == world and header.train == config["train"]
     # A resumed run continues in the same world: the backup and the margin included.
     message = refused(capsys, [*args, "--steps", "32", "--resume"])
-    assert "world.backup_policy: file has 'brake', expected 'swerve'" in message
+    assert "world.backup_policy: file has 'brake', expected 'auto'" in message
     message = refused(capsys, [*args, "--backup", "brake", "--margin", "0.04", "--resume"])
     assert "world.margin: file has 0.03, expected 0.04" in message
 

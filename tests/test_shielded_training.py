@@ -246,7 +246,7 @@ def test_a_shielded_run_records_its_shield_and_evaluates_under_it(shielded_run, 
     main(["evaluate", "--policy", str(out), "--methods", "mamps", "--episodes", "2",
           "--json", str(report)])  # fmt: skip
     row = json.loads(report.read_text())["rows"][0]
-    assert row["trained_shield"] == "mamps" and row["backup"] == world.backup_policy
+    assert row["trained_shield"] == "mamps" and row["backup"] == world.backup_name
 
 
 SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))

@@ -142,7 +142,10 @@ def rollout(world: CarWorld, key: jax.Array, steps: int) -> CarState:
         ({"collision_weight": -1.0}, "collision_weight=-1.0"),
         ({"safety": "exact"}, "safety='exact'"),
         ({"backup_policy": "nosuch"}, "backup_policy='nosuch'"),
-        ({"backup_policy": "Brake"}, "backup_policy='Brake' is invalid: it must be \"brake\" or"),
+        (
+            {"backup_policy": "Brake"},
+            'backup_policy=\'Brake\' is invalid: it must be "auto" or "brake"',
+        ),
         ({"swerve_decel_fraction": 0.0}, "swerve_decel_fraction=0.0 is invalid: it must be in"),
         ({"swerve_decel_fraction": 1.5}, "swerve_decel_fraction=1.5"),
         ({"swerve_decel_fraction": float("nan")}, "swerve_decel_fraction=nan"),
@@ -619,7 +622,7 @@ def test_swerve_steers_fully_away_from_the_object_ahead(
     heading: float, obstacle: tuple[float, float], side: int
 ) -> None:
     world = CarWorld(n_agents=1, n_obstacles=1)
-    assert world.backup_policy == "swerve"  # the default
+    assert world.backup_policy == "auto" and world.backup_name == "swerve"  # the default
     for speed, accel in ((2.0, -1.0), (1.0, -0.25)):  # full above swerve_slow_speed, gentle at it
         action = np.asarray(world.backup(one_car(heading, obstacle, speed)))
         np.testing.assert_array_equal(action, np.float32([[accel, side * world.max_steer]]))
@@ -1068,3 +1071,21 @@ def test_eager_calls_keep_the_input_errors() -> None:
         CarWorld(n_agents=2, n_obstacles=1, disturbance=0.1).step(
             state, jnp.zeros((2, 2)), jnp.zeros((3, 2))
         )
+
+
+def test_the_auto_backup_is_the_swerve_to_64_cars_and_the_planned_backup_beyond() -> None:
+    from mamps.cars.backups import SWERVE_MAX_AGENTS, backup_name
+
+    assert SWERVE_MAX_AGENTS == 64
+    assert CarWorld(n_agents=64, n_obstacles=1, arena_half_width=4.0).backup_name == "swerve"
+    big = CarWorld(n_agents=65, n_obstacles=1, arena_half_width=4.0)
+    assert big.backup_policy == "auto" and big.backup_name == "planned"
+    assert big.backup_object.memory and big.reset(jax.random.key(0)).steer is not None
+    assert (
+        CarWorld(
+            n_agents=65, n_obstacles=1, arena_half_width=4.0, backup_policy="brake"
+        ).backup_name
+        == "brake"
+    )
+    with pytest.raises(ValueError, match="backup_policy='Swerve' is invalid"):
+        backup_name("Swerve", 4)

@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from mamps.cars import BackupName, CarWorld
+from mamps.cars import BackupChoice, CarWorld
 
 WORLD_FLAGS: dict[str, str] = {
     "n_agents": "--agents",
@@ -52,11 +52,12 @@ class WorldFlags:
     """The safety check: "swept" (no contact between samples either) or "sampled" (the paper's)."""
     margin: Annotated[float | None, _default("margin")] = None
     """Safety margin m added to every contact distance."""
-    backup: Annotated[BackupName | None, _default("backup_policy")] = None
+    backup: Annotated[BackupChoice | None, _default("backup_policy")] = None
     """The shields' backup: "swerve" (brake, steering away from what is ahead), "planned"
     (the swerve's steering decided before each step and held: the broad phase covers it, for
-    64 cars and more), "committed" (the swerve, holding a full-lock steering once taken: for
-    a shield assuming slips) or "brake"."""
+    64 cars and more), "auto" (the swerve up to 64 cars, planned beyond), "committed" (the
+    swerve, holding a full-lock steering once taken: for a shield assuming slips) or
+    "brake"."""
 
     def world_fields(self) -> dict[str, Any]:
         """The `CarWorld` fields these flags set (the unset ones left out)."""

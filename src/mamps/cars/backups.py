@@ -283,8 +283,25 @@ BACKUPS: dict[str, Backup] = {
 }
 """The backup of each `CarWorld.backup_policy` name."""
 BackupName = Literal["brake", "swerve", "committed", "planned"]
+BackupChoice = Literal["auto", "brake", "swerve", "committed", "planned"]
+"""A `CarWorld.backup_policy`: a backup's name, or "auto" (`backup_name`)."""
 BACKUP_POLICIES: tuple[str, ...] = tuple(BACKUPS)
-"""The car world's backup policies by name (see `CarWorld.backup_policy`)."""
+"""The car world's backups by name (`CarWorld.backup_policy` is one of them, or "auto")."""
+SWERVE_MAX_AGENTS = 64
+"""`backup_policy="auto"` is the swerve up to this many cars and the planned backup beyond:
+the swerve's rollouts are dense (12 ms a decision at 64 cars, growing as N^2), the planned
+backup's have the exact broad phase (docs/scale.md)."""
+
+
+def backup_name(choice: str, n_agents: int) -> BackupName:
+    """The backup a `backup_policy` choice names in a world of `n_agents` cars."""
+    if choice == "auto":
+        return "swerve" if n_agents <= SWERVE_MAX_AGENTS else "planned"
+    if choice not in BACKUPS:
+        names = ", ".join(f'"{b}"' for b in ("auto", *BACKUP_POLICIES))
+        raise ValueError(f"backup_policy={choice!r} is invalid: it must be one of {names}.")
+    name: BackupName = choice  # type: ignore[assignment]
+    return name
 
 
 def steering_memory(state: CarState) -> Array:

@@ -21,7 +21,14 @@ import numpy as np
 from jax import Array
 
 from mamps.cars import backups, broad_phase, dynamics, safety, task
-from mamps.cars.backups import BACKUP_POLICIES, BACKUPS, Backup, BackupName
+from mamps.cars.backups import (
+    BACKUP_POLICIES,
+    BACKUPS,
+    Backup,
+    BackupChoice,
+    BackupName,
+    backup_name,
+)
 from mamps.cars.eager import compiled_when_eager
 from mamps.cars.state import F32, CarState
 
@@ -76,7 +83,7 @@ class CarWorld:
     observation_frame: Literal["body", "world"] = "body"
     """Frame of the relative vectors in `observe`: "body" (the car's own: ahead, left) or
     "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
-    backup_policy: BackupName = "swerve"
+    backup_policy: BackupChoice = "auto"
     """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
     "swerve" steers fully away from the nearest robot or obstacle ahead while it brakes, so
     a car stops turned away from what it was about to hit instead of facing it (a car that
@@ -89,8 +96,9 @@ class CarWorld:
     (within `plan_radius`) from the state before each step and holds it to rest (the
     state's `steer` keeps the plan), so a car's backup path depends on that car alone and
     the exact broad phase covers it: the backup for hundreds of cars (docs/scale.md). All
-    stop within `recovery_horizon` and keep a car at rest at rest. The default is "swerve"
-    (its liveness against the others: docs/backups.md); "brake" is the paper's."""
+    stop within `recovery_horizon` and keep a car at rest at rest. The default, "auto", is
+    the swerve up to 64 cars (the best liveness: docs/backups.md) and the planned backup
+    beyond (`backup_name` says which); "brake" is the paper's."""
     plan_radius: float = 1.0
     """The "planned" backup steers away from the nearest object ahead within this distance
     (m) of the car's centre, and straight when there is none."""
@@ -158,9 +166,14 @@ class CarWorld:
         return backups.recovery_horizon(self)
 
     @property
+    def backup_name(self) -> BackupName:
+        """The backup this world runs: `backup_policy`, with "auto" resolved for its size."""
+        return backup_name(self.backup_policy, self.n_agents)
+
+    @property
     def backup_object(self) -> Backup:
-        """The backup named by `backup_policy` (`mamps.cars.backups.BACKUPS`)."""
-        return BACKUPS[self.backup_policy]
+        """The backup this world runs (`backup_name`; `mamps.cars.backups.BACKUPS`)."""
+        return BACKUPS[self.backup_name]
 
     # ----------------------------------------------------------------------------- states
 
@@ -403,10 +416,10 @@ def _validate(world: CarWorld) -> None:
     )
     _check(world.safety in ("swept", "sampled"), "safety", world.safety, '"swept" or "sampled"')
     _check(
-        world.backup_policy in BACKUPS,
+        world.backup_policy in ("auto", *BACKUP_POLICIES),
         "backup_policy",
         world.backup_policy,
-        " or ".join(f'"{b}"' for b in BACKUP_POLICIES),
+        " or ".join(f'"{b}"' for b in ("auto", *BACKUP_POLICIES)),
     )
     _check(
         world.broad_phase in ("auto", "on", "off"),
@@ -415,7 +428,7 @@ def _validate(world: CarWorld) -> None:
         '"auto", "on" or "off"',
     )
     _check(
-        world.broad_phase != "on" or BACKUPS[world.backup_policy].per_car,
+        world.broad_phase != "on" or world.backup_object.per_car,
         "broad_phase",
         world.broad_phase,
         '"auto" or "off" with this backup (the broad phase serves "brake" and "planned")',

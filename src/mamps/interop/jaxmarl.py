@@ -140,7 +140,7 @@ def jaxmarl_env(
             to the proposed actions inside every step; infos then report "intervened" and
             "certified".
         **world_kwargs: Any other `CarWorld` field (episode_steps, safety, dt, ...);
-            `backup_policy` ("swerve", "committed" or "brake") is the shield's backup.
+            `backup_policy` (`backup_name`) is the shield's backup.
 
     Raises:
         ValueError: For an invalid world or shield method.

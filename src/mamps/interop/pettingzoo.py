@@ -320,7 +320,7 @@ def pettingzoo_env(
         seed: Seed of the env's key stream (`reset(seed=...)` restarts it); None draws one.
         render_mode: None or "rgb_array".
         **world_kwargs: Any other `CarWorld` field (episode_steps, safety, dt, ...);
-            `backup_policy` ("swerve", "committed" or "brake") is the shield's backup.
+            `backup_policy` (`backup_name`) is the shield's backup.
 
     Raises:
         ValueError: For an invalid world, shield method or render mode.

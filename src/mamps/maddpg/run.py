@@ -356,7 +356,7 @@ def train(
     save_policy(out / POLICY, state.nets.actors, _header(world, cfg, state, "policy"))
     from mamps.maddpg.plot import plot_curve
 
-    under = "no shield" if cfg.shield == "none" else f"{cfg.shield} ({world.backup_policy})"
+    under = "no shield" if cfg.shield == "none" else f"{cfg.shield} ({world.backup_name})"
     plot_curve(
         out / METRICS,
         out / CURVE,
