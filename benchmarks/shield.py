@@ -117,7 +117,7 @@ def numpy_latency_us(world: CarWorld, states: CarState, proposed: jax.Array, cou
         world.n_agents,
         world.n_obstacles,
         swept=world.safety == "swept",
-        backup_policy=world.backup_policy,
+        backup_policy=world.backup_name,
     )
     agents, obstacles = np.asarray(states.agents), np.asarray(states.obstacles)
     props = np.asarray(proposed)
@@ -137,7 +137,7 @@ def check_parity(world: CarWorld, states: CarState, proposed: jax.Array) -> int:
         world.n_agents,
         world.n_obstacles,
         swept=world.safety == "swept",
-        backup_policy=world.backup_policy,
+        backup_policy=world.backup_name,
     )
     agents, props = np.asarray(states.agents), np.asarray(proposed)
     obstacles = np.asarray(states.obstacles)  # the swerve backup steers away from them
@@ -513,7 +513,7 @@ def main() -> None:
     brake4 = dataclasses.replace(world4, backup_policy="brake")
     b_med, b_p99 = decision_latency(Shield(brake4, "mamps"), states4, proposed4, args.calls)
     table.add("mamps N=4 M=4, the paper's brake backup (us)", f"{b_med:.1f} / {b_p99:.1f}", "",
-              f"the default ({world4.backup_policy}) takes {med / b_med:.2f}x as long")  # fmt: skip
+              f"the default ({world4.backup_name}) takes {med / b_med:.2f}x as long")  # fmt: skip
 
     batch = 1024
     big4, bigprop4 = mid_episode_states(world4, episodes=64, steps=180, every=10, seed=1)

@@ -63,7 +63,7 @@ class Plain(CarWorld):
 
     @property
     def backup_object(self) -> Backup:
-        return PLAIN_BACKUPS[self.backup_policy]
+        return PLAIN_BACKUPS[self.backup_name]
 
 
 def plain(world: CarWorld) -> Plain:

@@ -45,7 +45,7 @@ def main() -> None:
         if shielded:
             under = evaluate_policy(world, policy, keys, Shield(world, "mamps"))
             row.update(
-                backup=world.backup_policy,
+                backup=world.backup_name,
                 mamps_pr_goal=under.pr_goal,
                 mamps_pr_safe=under.pr_safe,
                 mamps_pr_stuck=under.pr_stuck,
