@@ -6,7 +6,7 @@ writing a handful of pure JAX functions. Here: N point robots in the plane, stat
 axis), explicit Euler. Safe: every pair of robots at least `clearance` apart, checked in
 continuous time over each Euler step (positions move on straight segments, so the closest
 approach has a closed form). Stable: at rest and safe. Backup: brake each axis as hard as
-allowed, exactly to zero when slow.
+allowed; the step's `mamps.brake_to_rest` lands the speed on exactly 0, for any dt.
 
 Run: `.venv/bin/python examples/custom_system.py` (about 10 s). It shields a reckless policy
 (everyone accelerates towards the centroid, plus noise) on a batch of episodes and prints how
@@ -31,7 +31,7 @@ class Drones:
     """N planar double integrators; the state is a bare (N, 4) array [x, y, vx, vy]."""
 
     n_agents: int = 6
-    dt: float = 1 / 32  # a power of two: v + (-v / dt) dt == 0 exactly, so braking ends at rest
+    dt: float = 0.03
     max_accel: float = 2.0
     max_speed: float = 1.0
     clearance: float = 0.3
@@ -42,15 +42,18 @@ class Drones:
     @property
     def recovery_horizon(self) -> int:
         """States a backup rollout must hold: braking from max_speed, plus the start state."""
-        return math.ceil(self.max_speed / (self.max_accel * self.dt)) + 1
+        return mamps.rest_steps(self.max_speed, self.max_accel, self.dt) + 1
 
     def step(self, state: Array, actions: Array) -> Array:
-        """Explicit Euler; a non-finite action component brakes (the backup's)."""
-        actions = jnp.where(jnp.isfinite(actions), actions, self.backup(state))
+        """Explicit Euler; braking that reaches or passes zero speed ends exactly at rest.
+
+        Non-finite actions need no handling here: the shield never passes one on.
+        """
         a = jnp.clip(actions, -self.max_accel, self.max_accel)
         p, v = state[:, :2], state[:, 2:]
+        v_next = mamps.brake_to_rest(v, a, self.dt)
         return jnp.concatenate(
-            [p + v * self.dt, jnp.clip(v + a * self.dt, -self.max_speed, self.max_speed)], -1
+            [p + v * self.dt, jnp.clip(v_next, -self.max_speed, self.max_speed)], -1
         )
 
     def _pairs_ok(self, p0: Array, p1: Array) -> Array:
@@ -76,8 +79,12 @@ class Drones:
         return jnp.all(state[:, 2:] == 0, axis=1) & self.safe(state)
 
     def backup(self, state: Array) -> Array:
-        """Per axis, the acceleration that stops it this step if it can, else full braking."""
-        return jnp.clip(-state[:, 2:] / self.dt, -self.max_accel, self.max_accel)
+        """Full braking on each moving axis (the step ends it exactly at 0); 0 at rest."""
+        return -self.max_accel * jnp.sign(state[:, 2:])
+
+    def agent_leaves(self, state: Array) -> Array:
+        """The per-agent arrays of a state (for `check_system`): the whole (N, 4) array."""
+        return state
 
     def reset(self, key: Array) -> Array:
         """Robots at rest on a jittered grid, `clearance` apart or more (a stable start)."""
@@ -145,12 +152,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     assert isinstance(system, mamps.MultiAgentSystem)  # the protocol is all the shield needs
     # Before trusting the shield with new dynamics, test the assumptions of its guarantee
     # (stable within safe, a backup that stops within recovery_horizon, ...) on sample
-    # states: at rest, and moving at random speeds up to the limit.
+    # states: at rest, moving at random speeds, and at the speed limits (braking from there
+    # takes longest, and must end exactly at rest).
     keys = jax.random.split(jax.random.key(args.seed), 256)
     starts = jax.vmap(system.reset)(keys)
     speeds = jax.random.uniform(keys[0], (256, system.n_agents, 2), minval=-1.0, maxval=1.0)
     moving = starts.at[..., 2:].set(system.max_speed * speeds)
-    checked = mamps.check_system(system, jnp.concatenate([starts, moving]))
+    limits = starts.at[..., 2:].set(system.max_speed * jnp.where(speeds < 0, -1.0, 1.0))
+    checked = mamps.check_system(system, jnp.concatenate([starts, moving, limits]))
     print(f"check_system: {checked['agent_states']} agent-states pass")
     results = {}
     for shielded in (False, True):

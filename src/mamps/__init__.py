@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from mamps.cars import CarState, CarWorld
 from mamps.checker import check_system
+from mamps.rest import brake_to_rest, rest_steps
 from mamps.shield import Shield, ShieldInfo, is_recoverable
 from mamps.system import MultiAgentSystem
 
@@ -144,6 +145,7 @@ __all__ = [
     "MultiAgentSystem",
     "Shield",
     "ShieldInfo",
+    "brake_to_rest",
     "check_system",
     "configure_cpu",
     "evaluate_episodes",
@@ -153,5 +155,6 @@ __all__ = [
     "observation_policy",
     "pettingzoo_env",
     "render",
+    "rest_steps",
 ]
 __version__ = "0.1.0"

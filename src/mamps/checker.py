@@ -17,18 +17,30 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from mamps import system as protocol
 from mamps.shield import backup_rollout, check_configuration, configuration_check, resolve_horizon
 from mamps.system import MultiAgentSystem, State, step_checks
 
+EXACT_REST_HINT = (
+    "a backup that brakes with u = -v / dt does not reach v == 0 exactly: XLA fuses "
+    "v + u * dt into one multiply-add, so v + (-v / dt) * dt is not 0 for most dt; brake with "
+    "a select instead (mamps.rest.brake_to_rest), not a weaker stable set such as |v| <= eps"
+)
+"""The exact-rest pitfall, named in `check_system`'s messages where rest is not reached."""
+
 
 def check_system(
-    system: MultiAgentSystem, states: State, horizon: int | None = None
+    system: MultiAgentSystem,
+    states: State,
+    horizon: int | None = None,
+    agent_leaves: Callable[[State], Any] | None = None,
 ) -> dict[str, int]:
     """Test the assumptions of Theorem 1 on a batch of sample `states` of `system`.
 
     The shield's guarantee rests on properties of the system that it cannot see by itself;
     this function checks them where it can, on the given states (a pytree of states with one
-    leading batch axis, for example `jax.vmap(world.reset)(keys)` plus states in motion):
+    leading batch axis, for example `jax.vmap(world.reset)(keys)` plus states in motion, and
+    states at the speed limits, from where braking takes longest):
 
     - the shapes: `safe`, `stable`, `safe_step` return bool[N], `backup` returns finite
       (N, action_dim) actions, `step` returns a state of the same structure;
@@ -41,8 +53,14 @@ def check_system(
       backup's own actions as first actions);
     - the backup keeps a stable system stable: all stable at x, all stable after its step;
     - the horizon is long enough: from every state, under the backup, every agent either
-      becomes unsafe or reaches its stable set within `horizon` states (default
-      `system.recovery_horizon`), as Algorithm 2 asks.
+      becomes unsafe or reaches its stable set, exactly, within `horizon` states (default
+      `system.recovery_horizon`), as Algorithm 2 asks;
+    - where the per-agent arrays are declared (`agent_leaves`, a function of a state
+      returning them, else the system's optional `agent_leaves` method): a stable agent is at
+      rest, its rows of those arrays unchanged by the backup's step. Undeclared, this check
+      is skipped; shapes are never used to guess which arrays are per-agent.
+
+    A failure to reach or keep rest names the usual cause (`EXACT_REST_HINT`).
 
     Returns the number of states and agent-states checked; raises ValueError naming every
     violated property with how often it failed and the first (state, agent) where it did.
@@ -59,6 +77,10 @@ def check_system(
         )
     count = sizes.pop()
     first = jax.tree.map(lambda a: a[0], states)
+    declared = agent_leaves
+
+    def rows(x: State) -> list[Array] | None:
+        return protocol.agent_leaves(system, x, declared)
 
     def shape_of(name: str, fn: Callable[[State], Any]) -> Any:
         try:
@@ -102,6 +124,7 @@ def check_system(
         raise ValueError(
             f"{type(system).__name__} does not follow the protocol: " + "; ".join(wrong) + "."
         )
+    jax.eval_shape(rows, first)  # a declaration of the wrong shape raises here, uncompiled
 
     def one(x: State) -> dict[str, Array]:
         safe, stable = system.safe(x), system.stable(x)
@@ -118,6 +141,10 @@ def check_system(
         )
         fast = configuration_check(system, x, actions, actions, finite, horizon)
         configs = jnp.stack([jnp.ones(n, bool), jnp.zeros(n, bool)])
+        before, after = rows(x), rows(nxt)
+        moved = jnp.zeros(n, bool)
+        for a, b in zip(before or [], after or [], strict=True):
+            moved = moved | jnp.any((a != b).reshape(n, -1), axis=1)
         return {
             "stable but not safe": stable & ~safe,
             "safe_step true but the next state unsafe": ok & ~system.safe(nxt),
@@ -133,7 +160,10 @@ def check_system(
                 all_stable & ~jnp.all(system.stable(nxt)), (n,)
             ),
             f"neither unsafe nor stable after {horizon} backup states (horizon too short, "
-            "or the backup does not reach the stable set)": end.safe & ~end.recoverable,
+            "or the backup does not reach the stable set; if the stable set asks for rest: "
+            f"{EXACT_REST_HINT})": end.safe & ~end.recoverable,
+            "stable, but not at rest: the backup's step changes its per-agent arrays "
+            f"({EXACT_REST_HINT})": stable & moved,
         }
 
     failed = jax.device_get(jax.jit(jax.vmap(one))(states))

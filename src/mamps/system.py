@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
+import jax
+import jax.numpy as jnp
 from jax import Array
 
 State = Any
@@ -22,6 +24,18 @@ class MultiAgentSystem(Protocol):
 
     Every method is pure and traceable by JAX (jit, vmap, scan). Per-agent arrays have the
     agent axis first.
+
+    Non-finite actions are the shield's to handle, in one place: a proposed action holding a
+    NaN or inf is irrecoverable under any configuration that keeps it, so the shield gives
+    that agent its backup action, and in its checks simulates it with the backup action.
+    `step` is only ever given the finite actions the shield returns (or a finite backup), and
+    need not handle non-finite ones itself; what it does with them outside the shield
+    (unshielded, or under method "none", which hands proposals on unchanged) is the system's
+    own choice and no part of the guarantee.
+
+    Exact rest: a stable set such as "at rest" must be reached exactly, so braking must land
+    on v == 0 for the system's time step (`mamps.rest.brake_to_rest`, and `check_system`,
+    which names the pitfall when it does not).
 
     The optional methods below are found by name; the functions at the end of this module
     (`step_checks`, `recovers_within`, `recovery_check`) are their one
@@ -49,6 +63,13 @@ class MultiAgentSystem(Protocol):
     to `state` and passes it recoverable at once, and stops when every agent is decided, so
     the decisions are unchanged and come sooner. `check_system` compares the rollout with and
     without it.
+
+    Optional: `agent_leaves(state) -> pytree`, the declaration of which arrays of a state
+    carry the agent axis: a pytree of the per-agent arrays of `state` (each (N, ...)), for
+    example `(state.agents, state.goals)`, and not the obstacles, even where there are N of
+    those. `check_system` reads it (through `agent_leaves` below, or its own `agent_leaves`
+    argument) to test that an agent in its stable set is at rest: the backup's step leaves
+    its rows of these arrays unchanged. Nothing is guessed from shapes.
     """
 
     @property
@@ -140,3 +161,26 @@ def recovers_within(system: MultiAgentSystem, state: State, steps: Array) -> Arr
         return None
     sure: Array = early(state, steps)
     return sure
+
+
+def agent_leaves(
+    system: MultiAgentSystem, state: State, declared: Callable[[State], Any] | None = None
+) -> list[Array] | None:
+    """The per-agent arrays of `state` (each with the agent axis first), or None if undeclared.
+
+    `declared` (a function of the state) where given, else the system's optional
+    `agent_leaves(state)`; None where neither declares them. Raises ValueError where a
+    declared array does not have N rows.
+    """
+    select = declared if declared is not None else getattr(system, "agent_leaves", None)
+    if select is None:
+        return None
+    leaves: list[Array] = jax.tree.leaves(select(state))
+    n = system.n_agents
+    for k, leaf in enumerate(leaves):
+        if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != n:
+            raise ValueError(
+                f"agent_leaves declares an array of shape {jnp.shape(leaf)} (leaf {k}); "
+                f"every per-agent array must have the agent axis first ({n} rows)."
+            )
+    return leaves
