@@ -34,7 +34,7 @@ def test_custom_system_example_is_shielded_and_unshielded_collides(capsys) -> No
     assert results["MAMPS-shielded"]["certified"] == 1.0
     assert 0.0 < results["MAMPS-shielded"]["backup"] < 1.0  # it overrides some, not all
     out = capsys.readouterr().out
-    assert "0 of 40 robot-episodes unsafe" in out and "check_system: 2560 agent-states pass" in out
+    assert "0 of 40 robot-episodes unsafe" in out and "check_system: 3840 agent-states pass" in out
 
 
 def test_custom_system_backup_stops_within_its_horizon() -> None:
@@ -52,13 +52,26 @@ def test_custom_system_backup_stops_within_its_horizon() -> None:
 
 @pytest.mark.slow
 def test_check_system_catches_a_backup_that_rounds_short_of_rest() -> None:
-    # With dt = 0.05 (not a power of two) braking ends a float32 ulp or so away from v = 0,
-    # so some agents need more steps than recovery_horizon to stop: check_system says so.
+    # Braking by u = -v / dt with v + u dt, XLA's fused multiply-add leaves a speed a float32
+    # ulp or so away from 0, so the stable set (v == 0) is missed: check_system says so and
+    # names the pitfall. The example's own braking (mamps.brake_to_rest) stops exactly at
+    # dt = 0.05 too, which is no power of two.
     example = load("custom_system")
-    drones = example.Drones(dt=0.05)
-    v = jnp.linspace(-drones.max_speed, drones.max_speed, 64)
-    moving = jax.vmap(drones.reset)(jax.random.split(jax.random.key(0), 64))
+
+    class Fused(example.Drones):  # type: ignore[name-defined,misc]
+        def step(self, state: jax.Array, actions: jax.Array) -> jax.Array:
+            a = jnp.clip(actions, -self.max_accel, self.max_accel)
+            p, v = state[:, :2], state[:, 2:]
+            return jnp.concatenate([p + v * self.dt, v + a * self.dt], -1)
+
+        def backup(self, state: jax.Array) -> jax.Array:
+            return jnp.clip(-state[:, 2:] / self.dt, -self.max_accel, self.max_accel)
+
+    v = jnp.linspace(-1.0, 1.0, 64)
+    moving = jax.vmap(example.Drones().reset)(jax.random.split(jax.random.key(0), 64))
     moving = moving.at[..., 2].set(v[:, None]).at[..., 3].set(-v[:, None])
-    with pytest.raises(ValueError, match="neither unsafe nor stable after 11 backup states"):
-        mamps.check_system(drones, moving)
-    mamps.check_system(example.Drones(), moving)  # dt = 1/32 stops exactly
+    with pytest.raises(ValueError, match="neither unsafe nor stable after 19 backup states") as e:
+        mamps.check_system(Fused(dt=0.03), moving)
+    assert "multiply-add" in str(e.value)
+    mamps.check_system(example.Drones(dt=0.03), moving)
+    mamps.check_system(example.Drones(dt=0.05), moving)
