@@ -16,11 +16,13 @@ Safety is judged in continuous time: over one Euler step a robot moves on a stra
 segment (its heading changes only at the sample), so the closest approach of two robots
 and the distance of a segment to a rectangle have closed forms.
 
-The backup brakes at full deceleration and, while it brakes, turns the heading so that the
-robot moves along the tangent of the nearest robot or rectangle ahead of it, keeping it on
-its right. A robot that the shield lets creep forward towards an obstacle then slides
-around it instead of stopping face-on; at rest the backup does nothing, so a stopped robot
-stays exactly where it is.
+The backup (the swerve) brakes and, while it brakes, turns the heading so that the robot
+moves away from the nearest robot or rectangle ahead of it: along its tangent, keeping it on
+the robot's right, and `away_angle` (1 rad) further out. Below `slow_speed` (0.3) a turning
+robot brakes at a quarter of full braking, so it keeps moving along its new heading for a
+few steps. A robot that the shield lets creep towards an obstacle then stops turned away
+from it, and slides around it instead of stopping face-on; at rest the backup does nothing,
+so a stopped robot stays exactly where it is. `swerve=False` is the straight brake.
 
 Run: `python examples/unicycle_swarm.py --agents 16 --obstacles 8 --area 4 --steps 512
 --episodes 32 --seed 0`: one line per method with Pr(safe) (the fraction of robot-episodes
@@ -81,14 +83,16 @@ class UnicycleSwarm:
     """The go-to-goal controller holds a robot within this distance of its goal at rest."""
     obstacle_sides: tuple[float, float] = (0.1, 0.5)
     """Range of the rectangles' side lengths (uniform)."""
-    sense_radius: float = 0.3
-    """The backup turns away from robots and rectangles closer than this (surface distance)."""
     swerve: bool = True
-    """The backup turns (the swerve); False: it brakes straight."""
-    slow_speed: float = 0.0
-    """At or below this speed a turning backup brakes at `slow_fraction` of full braking."""
-    slow_fraction: float = 1.0
-    """Fraction of full braking below `slow_speed` while the backup turns."""
+    """The backup turns while it brakes (the swerve); False: it brakes straight."""
+    sense_radius: float = 0.3
+    """The swerve turns away from robots and rectangles closer than this (surface distance)."""
+    away_angle: float = 1.0
+    """The swerve's motion points this far (rad) beyond the tangent, away from the thing."""
+    slow_speed: float = 0.3
+    """At or below this speed the swerve, while it turns, brakes at `slow_fraction`."""
+    slow_fraction: float = 0.25
+    """Fraction of full braking of the turning swerve at or below `slow_speed`."""
     heading_gain: float = 1.0
     """The go-to-goal controller's u_omega = clip(heading_gain * heading error)."""
 
@@ -111,7 +115,11 @@ class UnicycleSwarm:
 
     @property
     def recovery_horizon(self) -> int:
-        """States a backup rollout holds: full braking from max_speed, plus the start."""
+        """States a backup rollout holds: the swerve's slowest braking from max_speed, + 1.
+
+        Full braking down to `slow_speed`, then `slow_fraction` of it, each counted by
+        `mamps.rest_steps` (float32, with a step to spare), plus the start state.
+        """
         fast = max(self.max_speed - self.slow_speed, 0.0)
         slow = min(self.slow_speed, self.max_speed)
         steps = mamps.rest_steps(fast, self.max_action, self.dt) if fast > 0 else 1
@@ -151,13 +159,20 @@ class UnicycleSwarm:
         return (state.agents[:, 3] == 0) & self.safe(state)
 
     def backup(self, state: SwarmState) -> Array:
-        """Full braking, turning the motion tangent to the nearest thing ahead; 0 at rest."""
+        """The swerve (N, 2): braking, the motion turned away from the nearest thing ahead.
+
+        A robot at rest gets (0, 0) and stays exactly where it is; with `swerve` False, or
+        nothing within `sense_radius` ahead, a moving robot brakes straight at full power.
+        """
         theta, v = state.agents[:, 2], state.agents[:, 3]
         moving = v != 0
         direction = jnp.where(v < 0, -1.0, 1.0)
         motion = direction[:, None] * jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1)
         towards, found = self._nearest_ahead(state, motion)
-        tangent = jnp.stack([-towards[:, 1], towards[:, 0]], -1)  # it stays on the right
+        c, s = math.cos(math.pi / 2 + self.away_angle), math.sin(math.pi / 2 + self.away_angle)
+        tangent = jnp.stack(  # it stays on the right
+            [c * towards[:, 0] - s * towards[:, 1], s * towards[:, 0] + c * towards[:, 1]], -1
+        )
         target = jnp.arctan2(direction * tangent[:, 1], direction * tangent[:, 0])
         turn = wrap(target - theta) / (self.turn_gain * self.dt)
         turning = moving & found & self.swerve
@@ -469,8 +484,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--methods", default="none,naive,mamps", help="comma-separated")
     parser.add_argument("--policy", default="goal", choices=sorted(POLICIES))
+    parser.add_argument("--backup", default="swerve", choices=("swerve", "brake"))
     args = parser.parse_args(argv)
-    world = UnicycleSwarm(n_agents=args.agents, n_obstacles=args.obstacles, area=args.area)
+    world = UnicycleSwarm(
+        n_agents=args.agents,
+        n_obstacles=args.obstacles,
+        area=args.area,
+        swerve=args.backup == "swerve",
+    )
     results = {}
     for method in args.methods.split(","):
         out, seconds = run(world, method, args.policy, args.episodes, args.steps, args.seed)
@@ -486,8 +507,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         results[method] = row
         print(
             f"agents={args.agents} obstacles={args.obstacles} method={method} "
+            f"backup={args.backup} "
             f"pr_safe={row['pr_safe']:.3f} pr_goal={row['pr_goal']:.3f} "
-            f"backup={row['backup']:.3f} certified={row['certified']:.3f} "
+            f"on_backup={row['backup']:.3f} certified={row['certified']:.3f} "
             f"ms_per_step={row['ms_per_step']:.3f}"
         )
     return results

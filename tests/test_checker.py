@@ -144,3 +144,17 @@ def test_check_system_reads_declared_per_agent_arrays_with_as_many_lights_as_car
     with pytest.raises(ValueError, match=r"declares an array of shape \(4,\)"):
         check_system(Carts(n_lights=4), cart_states(3, 4), agent_leaves=lambda s: s["lights"])
     assert mamps.brake_to_rest is brake_to_rest and mamps.rest_steps is rest_steps
+
+
+@pytest.mark.parametrize("backup", ["brake", "swerve"])
+def test_the_car_worlds_braking_reaches_exact_rest(backup: str) -> None:
+    # The car world clips its speed to [0, max_speed] in the Euler step, so braking lands on
+    # v == 0 exactly at its dt = 0.025 (no power of two), from every speed up to the limit.
+    world = mamps.CarWorld(n_agents=2, n_obstacles=1, backup_policy=backup)
+    starts = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 33))
+    v = jnp.linspace(0.0, world.max_speed, 33, dtype=jnp.float32)
+    states = dataclasses.replace(starts, agents=starts.agents.at[..., 2].set(v[:, None]))
+    step = jax.jit(jax.vmap(lambda s: world.step(s, world.backup(s))))
+    for _ in range(world.recovery_horizon - 1):
+        states = step(states)
+    assert bool(jnp.all(states.agents[..., 2] == 0))
