@@ -158,3 +158,18 @@ def test_the_car_worlds_braking_reaches_exact_rest(backup: str) -> None:
     for _ in range(world.recovery_horizon - 1):
         states = step(states)
     assert bool(jnp.all(states.agents[..., 2] == 0))
+
+
+def test_the_shield_is_the_one_place_for_non_finite_actions() -> None:
+    # Carts.step does nothing about NaN or inf (a NaN action would make a NaN state): the
+    # shield gives those carts their backup action, for every method that shields.
+    system = Carts()
+    state = {"carts": jnp.asarray([[0.0, 0.3], [1.0, -0.2], [2.0, 0.0]]), "lights": jnp.zeros(3)}
+    proposed = jnp.asarray([[jnp.nan], [0.5], [jnp.inf]])
+    backup = system.backup(state)
+    for method in ("naive", "mamps", "exact"):
+        actions, info = jax.jit(mamps.Shield(system, method))(state, proposed)
+        assert bool(jnp.all(jnp.isfinite(actions))) and bool(info.certified), method
+        np.testing.assert_array_equal(actions[jnp.asarray([0, 2])], backup[jnp.asarray([0, 2])])
+        assert not info.use_learned[0] and not info.use_learned[2], method
+    assert bool(mamps.Shield(system, "mamps")(state, proposed)[1].use_learned[1])

@@ -15,6 +15,8 @@ Departures from the paper where it is silent (see docs/shield.md):
 - MAMPS returns after at most N + 1 checks: if the all-backup configuration fails, it returns
   the backup for every agent with `certified=False` (the literal Algorithm 1 loops forever).
 - A non-finite proposed action makes its agent irrecoverable; it is simulated as the backup.
+  This is the one place non-finite actions are handled (`mamps.system`): the actions of
+  `naive`, `mamps` and `exact` are finite wherever the backup's are.
 """
 
 from __future__ import annotations
