@@ -75,3 +75,15 @@ def test_check_system_catches_a_backup_that_rounds_short_of_rest() -> None:
     assert "multiply-add" in str(e.value)
     mamps.check_system(example.Drones(dt=0.03), moving)
     mamps.check_system(example.Drones(dt=0.05), moving)
+
+
+@pytest.mark.slow
+def test_unicycle_swarm_example_prints_one_line_per_method(capsys) -> None:
+    example = load("unicycle_swarm")
+    argv = ["--agents", "4", "--obstacles", "2", "--area", "2", "--steps", "48"]
+    results = example.main([*argv, "--episodes", "2", "--methods", "none,mamps"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [line.split()[2] for line in lines] == ["method=none", "method=mamps"]
+    assert lines[1].startswith("agents=4 obstacles=2 method=mamps backup=swerve pr_safe=1.000 ")
+    assert results["mamps"]["pr_safe"] == 1.0 and results["mamps"]["certified"] == 1.0
+    assert 0.0 <= results["mamps"]["pr_goal"] <= 1.0

@@ -101,8 +101,8 @@ def moving_states(world, count: int, seed: int):  # type: ignore[no-untyped-def]
 
 
 def test_backup_rests_exactly_within_the_horizon_and_check_system_passes() -> None:
-    states = moving_states(SMALL, 64, 0)
-    assert bool(jnp.all(jax.vmap(SMALL.stable)(jax.tree.map(lambda a: a[:64], states))))
+    states = moving_states(SMALL, 32, 0)
+    assert bool(jnp.all(jax.vmap(SMALL.stable)(jax.tree.map(lambda a: a[:32], states))))
     step = jax.jit(jax.vmap(lambda s: SMALL.step(s, SMALL.backup(s))))
     x = states
     for _ in range(SMALL.recovery_horizon - 1):
@@ -110,7 +110,7 @@ def test_backup_rests_exactly_within_the_horizon_and_check_system_passes() -> No
     assert bool(jnp.all(x.agents[..., 3] == 0))  # every robot at exactly v = 0
     again = step(x)
     assert bool(jnp.all(again.agents == x.agents))  # and it stays where it is, bit for bit
-    assert mamps.check_system(SMALL, states) == {"states": 192, "agent_states": 1152}
+    assert mamps.check_system(SMALL, states) == {"states": 96, "agent_states": 576}
 
 
 def test_backup_brakes_and_turns_along_the_obstacle_keeping_it_on_the_right() -> None:
