@@ -117,11 +117,12 @@ class UnicycleSwarm:
     def recovery_horizon(self) -> int:
         """States a backup rollout holds: the swerve's slowest braking from max_speed, + 1.
 
-        Full braking down to `slow_speed`, then `slow_fraction` of it, each counted by
-        `mamps.rest_steps` (float32, with a step to spare), plus the start state.
+        Full braking down to `slow_speed`, then `slow_fraction` of it (the straight brake:
+        full braking all the way), each counted by `mamps.rest_steps` (float32, with a step
+        to spare), plus the start state.
         """
-        fast = max(self.max_speed - self.slow_speed, 0.0)
-        slow = min(self.slow_speed, self.max_speed)
+        slow = min(self.slow_speed, self.max_speed) if self.swerve else 0.0
+        fast = self.max_speed - slow
         steps = mamps.rest_steps(fast, self.max_action, self.dt) if fast > 0 else 1
         if slow > 0:
             steps += mamps.rest_steps(slow, self.max_action * self.slow_fraction, self.dt)
