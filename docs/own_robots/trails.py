@@ -63,7 +63,12 @@ def main() -> None:
         ax.set_title(
             f"{name}: Pr(safe) = {1 - unsafe.mean():.3f}, Pr(goal) = {out['reached'][0].mean():.3f}"
         )
-    axes[0].text(0.02, 0.02, "red ring (at its end): the robot collided on the way", transform=axes[0].transAxes)
+    axes[0].text(
+        0.02,
+        0.02,
+        "red ring (at its end): the robot collided on the way",
+        transform=axes[0].transAxes,
+    )
     fig.tight_layout()
     path = Path(__file__).with_name("trails.png")
     fig.savefig(path, dpi=110)
