@@ -18,11 +18,11 @@ and the distance of a segment to a rectangle have closed forms.
 
 The backup (the swerve) brakes and, while it brakes, turns the heading so that the robot
 moves away from the nearest robot or rectangle ahead of it: along its tangent, keeping it on
-the robot's right, and `away_angle` (1 rad) further out. Below `slow_speed` (0.3) a turning
-robot brakes at a quarter of full braking, so it keeps moving along its new heading for a
-few steps. A robot that the shield lets creep towards an obstacle then stops turned away
-from it, and slides around it instead of stopping face-on; at rest the backup does nothing,
-so a stopped robot stays exactly where it is. `swerve=False` is the straight brake.
+the robot's right, and `away_angle` (1 rad) further out. While it turns it brakes at a
+quarter of full braking, so it keeps moving along its new heading for a few steps. A robot
+that the shield lets creep towards an obstacle then stops turned away from it, and slides
+around it instead of stopping face-on; at rest the backup does nothing, so a stopped robot
+stays exactly where it is. `swerve=False` is the straight brake.
 
 Run: `python examples/unicycle_swarm.py --agents 16 --obstacles 8 --area 4 --steps 512
 --episodes 32 --seed 0`: one line per method with Pr(safe) (the fraction of robot-episodes
@@ -89,10 +89,8 @@ class UnicycleSwarm:
     """The swerve turns away from robots and rectangles closer than this (surface distance)."""
     away_angle: float = 1.0
     """The swerve's motion points this far (rad) beyond the tangent, away from the thing."""
-    slow_speed: float = 0.3
-    """At or below this speed the swerve, while it turns, brakes at `slow_fraction`."""
-    slow_fraction: float = 0.25
-    """Fraction of full braking of the turning swerve at or below `slow_speed`."""
+    turn_braking: float = 0.25
+    """Fraction of full braking while the swerve turns (it keeps moving along its turn)."""
     heading_gain: float = 1.0
     """The go-to-goal controller's u_omega = clip(heading_gain * heading error)."""
 
@@ -115,18 +113,13 @@ class UnicycleSwarm:
 
     @property
     def recovery_horizon(self) -> int:
-        """States a backup rollout holds: the swerve's slowest braking from max_speed, + 1.
+        """States a backup rollout holds: its slowest braking from max_speed, plus the start.
 
-        Full braking down to `slow_speed`, then `slow_fraction` of it (the straight brake:
-        full braking all the way), each counted by `mamps.rest_steps` (float32, with a step
-        to spare), plus the start state.
+        The swerve's slowest is `turn_braking` of full braking all the way, the straight
+        brake's full braking; `mamps.rest_steps` counts the float32 steps (one to spare).
         """
-        slow = min(self.slow_speed, self.max_speed) if self.swerve else 0.0
-        fast = self.max_speed - slow
-        steps = mamps.rest_steps(fast, self.max_action, self.dt) if fast > 0 else 1
-        if slow > 0:
-            steps += mamps.rest_steps(slow, self.max_action * self.slow_fraction, self.dt)
-        return steps + 1
+        fraction = self.turn_braking if self.swerve else 1.0
+        return mamps.rest_steps(self.max_speed, self.max_action * fraction, self.dt) + 1
 
     def step(self, state: SwarmState, actions: Array) -> SwarmState:
         """One explicit Euler step; braking to or past v = 0 ends exactly at rest."""
@@ -178,8 +171,7 @@ class UnicycleSwarm:
         turn = wrap(target - theta) / (self.turn_gain * self.dt)
         turning = moving & found & self.swerve
         u_omega = jnp.where(turning, jnp.clip(turn, -self.max_action, self.max_action), 0)
-        gentle = turning & (jnp.abs(v) <= self.slow_speed)
-        u_a = -self.max_action * jnp.sign(v) * jnp.where(gentle, self.slow_fraction, 1.0)
+        u_a = -self.max_action * jnp.sign(v) * jnp.where(turning, self.turn_braking, 1.0)
         return jnp.stack([u_omega, u_a], -1).astype(F32)
 
     def agent_leaves(self, state: SwarmState) -> tuple[Array, Array]:
