@@ -100,6 +100,7 @@ def moving_states(world, count: int, seed: int):  # type: ignore[no-untyped-def]
     return us.SwarmState(agents=agents, goals=tile(starts.goals), obstacles=tile(starts.obstacles))
 
 
+@pytest.mark.slow
 def test_backup_rests_exactly_within_the_horizon_and_check_system_passes() -> None:
     states = moving_states(SMALL, 32, 0)
     assert bool(jnp.all(jax.vmap(SMALL.stable)(jax.tree.map(lambda a: a[:32], states))))
@@ -135,6 +136,7 @@ def test_backup_brakes_and_turns_along_the_obstacle_keeping_it_on_the_right() ->
 POLICIES = ("random", "adversarial", "nan")
 
 
+@pytest.mark.slow
 def test_theorem_1_shielded_episodes_never_collide() -> None:
     # From stable starts, under random, adversarial and broken (NaN/inf) policies, every
     # shielded step is safe in continuous time and every decision certified, and no NaN
