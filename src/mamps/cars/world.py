@@ -301,6 +301,13 @@ class CarWorld:
         """bool[N]: agent i is at rest and safe (X_stable^i)."""
         return (state.speeds == 0) & self.safe(state)
 
+    def agent_leaves(self, state: CarState) -> tuple[Array, Array]:
+        """Per-agent arrays (the protocol's declaration): each car's x, y, v, theta and goal.
+
+        `check_system` checks that the backup's step leaves a stable car's rows unchanged.
+        """
+        return state.agents, state.goals
+
     def step_checks(self, state: CarState, next_state: CarState) -> tuple[Array, Array]:
         """(safe_step, safe_step & stable(next_state)) for the shield's backup rollouts.
 
