@@ -77,7 +77,8 @@ def parse(args: Sequence[str]) -> Any:
         union,
         args=list(args),
         prog="mamps",
-        description="Multi-agent model predictive shielding: train, evaluate, reproduce, demo. "
+        description="Multi-agent model predictive shielding: train, evaluate, reproduce, "
+        "compare, demo. "
         f"Add --debug (or set {DEBUG_ENV}=1) to see the traceback of an error.",
         config=(tyro.conf.OmitArgPrefixes, tyro.conf.OmitSubcommandPrefixes),
     )
@@ -85,6 +86,7 @@ def parse(args: Sequence[str]) -> Any:
 
 def _commands(args: Sequence[str]) -> dict[type, tuple[str, Callable[[Any], Any], Any]]:
     """Each command's dataclass -> (name, function that runs it, defaults for `args`)."""
+    from mamps.compare import CompareCommand, compare_command
     from mamps.demo import DemoCommand, demo
     from mamps.experiments import (
         EvaluateCommand,
@@ -98,5 +100,6 @@ def _commands(args: Sequence[str]) -> dict[type, tuple[str, Callable[[Any], Any]
         DemoCommand: ("demo", demo, DemoCommand()),
         EvaluateCommand: ("evaluate", evaluate_command, EvaluateCommand()),
         ReproduceCommand: ("reproduce", reproduce_command, ReproduceCommand()),
+        CompareCommand: ("compare", compare_command, CompareCommand()),
         TrainCommand: ("train", train_command, train_default(args)),
     }

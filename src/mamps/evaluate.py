@@ -55,8 +55,9 @@ def evaluate_episodes(
         policy: `policy(state, key) -> actions (N, 2)`, or a name: "maddpg",
             "maddpg-shielded", "goal", "random", "adversarial", "nan", a checkpoint (.eqx)
             or a training run folder (`mamps.named.make_policy`).
-        shield: a `mamps.Shield` (it may simulate another world than `world`), a method name
-            ("none", "naive", "mamps", "exact"), or None: no shield and no check.
+        shield: a `mamps.Shield` (it may simulate another world than `world`) or another
+            filter (`mamps.filters`), a method name ("none", "naive", "mamps", "exact",
+            "cbf", "cbf-dec", "orca"), or None: no shield and no check.
         episodes: number of episodes; their keys are `episode_keys(seed, episodes)`.
         seed: the seed of the episode keys: the same seed, the same start states and policy
             randomness for every policy and shield.
@@ -67,8 +68,8 @@ def evaluate_episodes(
     The compiled program is reused by later calls with the same world, policy, shield,
     steps and disturbance (named policies and shields included).
     """
+    from mamps.filters import make_filter
     from mamps.named import cached_policy
-    from mamps.shield import make_shield
 
     if keys is None:
         _check_count("episodes", episodes)
@@ -77,7 +78,7 @@ def evaluate_episodes(
         _check_count("steps", steps)
     check_disturbance(world, disturb)
     if isinstance(shield, str):
-        shield = make_shield(world, shield)
+        shield = make_filter(world, shield)
     if isinstance(policy, str):
         policy = cached_policy(policy, world)
     run = run_episodes(world, policy, shield, keys, steps, disturb)

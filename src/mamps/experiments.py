@@ -20,10 +20,11 @@ from mamps.cars import BackupName, CarState, CarWorld
 from mamps.disturbances import DisturbanceMode, make_disturbance
 from mamps.episode import Episode, episode_keys
 from mamps.evaluate import LATENCY_SAMPLES, decision_latency, evaluate_episodes
+from mamps.filters import DEFAULT_ALPHA, FILTERS, METHODS, QP_METHODS, make_filter
 from mamps.named import SETTINGS, cached_policy
 from mamps.options import WORLD_FLAGS, WorldFlags, build_world, flag_message
 from mamps.outputs import output_files, output_folder
-from mamps.shield import METHODS, make_shield
+from mamps.shield import METHODS as SHIELD_METHODS
 
 
 def _hint(default: str) -> Any:
@@ -49,7 +50,8 @@ class EvaluateCommand:
     policy: str = "maddpg"
     """A name (maddpg, maddpg-shielded, random, adversarial, nan, goal), a .eqx or a run folder."""
     methods: str = "none,naive,mamps"
-    """Comma-separated shield methods: none, naive, mamps, exact."""
+    """Comma-separated methods: the shield's none, naive, mamps, exact; the other filters
+    cbf (centralised CBF-QP), cbf-dec (decentralised CBF-QP) and orca (docs/filters.md)."""
     episodes: int = 500
     """Number of paired episodes (the same start states for every method)."""
     seed: int = 0
@@ -90,7 +92,7 @@ class ReproduceCommand:
     """Folder for results.json, results.md, episodes.csv, figures and GIFs."""
     seed: int = 0
     """Seed of the start states."""
-    methods: str = ",".join(METHODS)
+    methods: str = ",".join(SHIELD_METHODS)
     """Comma-separated methods of the paper's rows."""
     force: bool = False
     """Replace a non-empty output folder."""
@@ -101,7 +103,7 @@ class ReproduceCommand:
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
-    """Methods from 'none,naive' or a sequence; each one of `mamps.shield.METHODS`."""
+    """Methods from 'none,naive' or a sequence; each one of `mamps.filters.METHODS`."""
     names = methods.split(",") if isinstance(methods, str) else list(methods)
     names = [m.strip() for m in names if m.strip()]
     bad = [m for m in names if m not in METHODS]
@@ -138,19 +140,21 @@ def evaluate_setting(
     latency: bool = True,
     shield_world: CarWorld | None = None,
     disturbance_mode: str = "random",
+    alpha: float = DEFAULT_ALPHA,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Episode]]:
     """Evaluate one setting and policy under several methods on the same paired episodes.
 
     The shields simulate `shield_world` (default: `world`, which is the world stepped; a
     disturbed world's slips are drawn by `disturbance_mode`, see `mamps.disturbances`).
+    `alpha` is the CBF-QP filters' class-K gain (`mamps.filters.CBFFilter`).
     Returns the summary rows (the JSON schema), the per-episode rows and the episodes.
     """
     _check_episodes(episodes)
     simulated = world if shield_world is None else shield_world
     try:  # every refusal before anything is compiled
-        shields = {method: make_shield(simulated, method, horizon) for method in methods}
+        shields = {m: make_filter(simulated, m, horizon, alpha=alpha) for m in methods}
     except ValueError as err:
-        flags = {"method": "--methods", "horizon": "--horizon"}
+        flags = {"method": "--methods", "horizon": "--horizon", "alpha": "--alpha"}
         raise ValueError(flag_message(str(err), flags)) from None
     try:
         disturb = make_disturbance(world, disturbance_mode)
@@ -179,7 +183,17 @@ def evaluate_setting(
             "seed": seed,
             **disturbance_fields(world, simulated, disturbance_mode),
         }
-        summary.append({**head, **stats, "latency_us_median": lat[0], "latency_us_p99": lat[1]})
+        infeasible = 1 - stats["certified_fraction"] if method in QP_METHODS else math.nan
+        summary.append(
+            {
+                **head,
+                **stats,
+                "latency_us_median": lat[0],
+                "latency_us_p99": lat[1],
+                "infeasible_fraction": infeasible,
+                "alpha": alpha if method in QP_METHODS else None,
+            }
+        )
         per_episode.extend({**head, **row} for row in rows)
         runs[method] = run
     return summary, per_episode, runs
@@ -293,28 +307,37 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The results table: one line per (setting, policy, method).
 
     Steps to goal is the mean over the agent-episodes that reached the goal ("nan" if none).
+    Rows of QP filters (`mamps.filters.QP_METHODS`) add the column of infeasible decisions.
     """
+    qp = any(math.isfinite(r.get("infeasible_fraction", math.nan)) for r in rows)
     lines = [
         "| setting | policy | method | Pr(safe) [95% CI] | Pr(safe), sampled | Pr(goal) [95% CI]"
         " | Pr(stuck) [95% CI] | steps to goal | mean return | backup frac. | checks/step"
-        " | certified | latency median / p99 (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " | certified | latency median / p99 (us) |" + (" infeasible QP |" if qp else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if qp else ""),
     ]
     for r in rows:
+        extra = ""
+        if qp:
+            value = r.get("infeasible_fraction", math.nan)
+            extra = f" {value:.3f} |" if math.isfinite(value) else " - |"
         lines.append(
             f"| {r['agents']}A{r['obstacles']}O | {r['policy']} | {_method_cell(r)} "
             f"| {_with_ci(r, 'pr_safe')} | {r['pr_safe_sampled']:.3f} | {_with_ci(r, 'pr_goal')} "
             f"| {_with_ci(r, 'pr_stuck')} | {r['mean_steps_to_goal']:.1f} "
             f"| {r['mean_return']:.1f} | {r['backup_fraction']:.3f} | {r['mean_iterations']:.2f} "
             f"| {r['certified_fraction']:.3f} "
-            f"| {r['latency_us_median']:.0f} / {r['latency_us_p99']:.0f} |"
+            f"| {r['latency_us_median']:.0f} / {r['latency_us_p99']:.0f} |" + extra
         )
     return "\n".join(lines) + "\n"
 
 
 def _method_cell(row: dict[str, Any]) -> str:
-    """The method, with the backup it shields with ("mamps (swerve)"; "none" has none)."""
-    if row["method"] == "none" or "backup" not in row:
+    """The method, with the backup it shields with ("mamps (swerve)").
+
+    "none" and the other filters have none.
+    """
+    if row["method"] in ("none", *FILTERS) or "backup" not in row:
         return str(row["method"])
     return f"{row['method']} ({row['backup']})"
 

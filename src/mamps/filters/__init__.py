@@ -51,4 +51,13 @@ def make_filter(
     return CBFFilter(system, decentralised=method == "cbf-dec", alpha=alpha)
 
 
-__all__ = ["FILTERS", "METHODS", "QP_METHODS", "CBFFilter", "FilterInfo", "OrcaFilter", "make_filter"]
+__all__ = [
+    "DEFAULT_ALPHA",
+    "FILTERS",
+    "METHODS",
+    "QP_METHODS",
+    "CBFFilter",
+    "FilterInfo",
+    "OrcaFilter",
+    "make_filter",
+]

@@ -132,7 +132,7 @@ def _bounds(world: CarWorld, state: CarState) -> tuple[Array, Array]:
 
 
 def to_inputs(world: CarWorld, actions: Array) -> Array:
-    """u (N, 2) of actions [accel, steer] clipped to the box."""
+    """The inputs u (N, 2) of actions [accel, steer] clipped to the box."""
     a = jnp.clip(actions[:, 0], -world.max_accel, world.max_accel) / world.max_accel
     steer = jnp.clip(actions[:, 1], -world.max_steer, world.max_steer)
     return jnp.stack([a, jnp.tan(steer) / math.tan(world.max_steer)], axis=-1)
@@ -157,7 +157,7 @@ class QPSolution(NamedTuple):
 
 
 def _solve(q_diag: Array, q_lin: Array, g: Array, h: Array) -> Array:
-    """x of min 1/2 x'diag(q_diag)x + q_lin'x s.t. g x <= h, by qpax, in float64.
+    """The solution x of min 1/2 x'diag(q_diag)x + q_lin'x s.t. g x <= h, by qpax, in float64.
 
     float64 because qpax floors its slacks and duals at sqrt(eps): in float32 the
     complementarity residual of a constraint at the slack penalty's dual (1e3) stays near
@@ -199,9 +199,7 @@ def _solve_many(q_diag: Array, q_lin: Array, g: Array, h: Array) -> Array:
 
 
 @_solve_many.def_vmap
-def _solve_many_batched(
-    axis_size: int, in_batched: list[bool], *args: Array
-) -> tuple[Array, bool]:
+def _solve_many_batched(axis_size: int, in_batched: list[bool], *args: Array) -> tuple[Array, bool]:
     args = tuple(
         a if b else jnp.broadcast_to(a, (axis_size, *a.shape))
         for a, b in zip(args, in_batched, strict=True)
@@ -224,10 +222,11 @@ def _qp(u_ref: Array, coeffs: Array, rhs: Array, lower: Array, upper: Array) -> 
     """(u, slack, solved) of the slack-relaxed CBF-QP over the cars' inputs `u_ref` (2 n,).
 
     Rows coeffs @ u + slack >= -rhs, slack >= 0, lower <= u <= upper. A car in no row
-    that is active at the solver's iterate (within ACTIVE_GAP) keeps its u_ref exactly: in
-    the QP's solution a car without an active row has its unconstrained optimum u_ref (an
+    that is active at the solver's iterate (within ACTIVE_GAP) gets u_ref clipped to its
+    bounds exactly: in the QP's solution a car without an active row has that optimum (an
     interior-point iterate stays a little inside active bounds); if that breaks a row, the
-    iterate is kept. `solved`: the iterate is finite and meets every row within
+    iterate is kept. Where the clipped u_ref meets every row with no slack, it is the
+    solution and is returned as it is. `solved`: the iterate is finite and meets every row within
     `SOLVED_TOLERANCE`.
     """
     n_u, n_c = u_ref.shape[0], rhs.shape[0]
@@ -242,10 +241,13 @@ def _qp(u_ref: Array, coeffs: Array, rhs: Array, lower: Array, upper: Array) -> 
     active = coeffs @ u + slack + rhs <= ACTIVE_GAP  # (C,)
     cars = jnp.abs(coeffs).reshape(n_c, -1, 2).sum(-1) > 0  # (C, n): the rows' cars
     free = ~jnp.any(active[:, None] & cars, axis=0)
-    polished = jnp.where(jnp.repeat(free, 2), u_ref, u)
+    polished = jnp.where(jnp.repeat(free, 2), jnp.clip(u_ref, lower, upper), u)
     keeps = jnp.all(coeffs @ polished + slack + rhs >= 0)
     u = jnp.where(keeps, polished, u)
-    return u, jnp.where(keeps & jnp.all(free), 0.0, slack), solved | (keeps & jnp.all(free))
+    clipped = jnp.clip(u_ref, lower, upper)
+    ref_ok = jnp.all(coeffs @ clipped + rhs >= 0)  # then the clipped u_ref is the solution
+    u = jnp.where(ref_ok, clipped, u)
+    return u, jnp.where(ref_ok, 0.0, slack), solved | ref_ok
 
 
 def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: float) -> QPSolution:
@@ -290,9 +292,7 @@ def nearest(world: CarWorld, state: CarState, k: int) -> Array:
     return jax.lax.top_k(-d, k)[1].astype(jnp.int32)
 
 
-def decentral_solution(
-    world: CarWorld, state: CarState, u_ref: Array, alpha: float
-) -> QPSolution:
+def decentral_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: float) -> QPSolution:
     """The decentralised QPs: car i's inputs, its k nearest neighbours, shared responsibility."""
     n = world.n_agents
     k = min(NEIGHBOURS, n - 1 + world.n_obstacles)

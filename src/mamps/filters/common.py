@@ -38,8 +38,11 @@ def prepare(world: CarWorld, proposed: Array) -> tuple[Array, Array]:
 
 
 def effective_actions(world: CarWorld, state: CarState, actions: Array) -> Array:
-    """What actions do at `state`: the acceleration the speed clip lets through, the steer
-    clipped to the box, and 0 for the steer of a car at rest (which turns nothing)."""
+    """What actions (N, 2) do at `state`.
+
+    The acceleration the speed clip lets through, the steer clipped to the box, and 0 for
+    the steer of a car at rest (which turns nothing).
+    """
     v = state.speeds
     accel = jnp.clip(actions[:, 0], -world.max_accel, world.max_accel)
     accel = (jnp.clip(v + accel * world.dt, 0.0, world.max_speed) - v) / world.dt
@@ -50,8 +53,10 @@ def effective_actions(world: CarWorld, state: CarState, actions: Array) -> Array
 def executed_as_proposed(
     world: CarWorld, state: CarState, proposed: Array, actions: Array
 ) -> Array:
-    """(N,) bool: car i's action does at `state` what its finite proposal does (see
-    `effective_actions`), within AS_PROPOSED_TOLERANCE."""
+    """(N,) bool: car i's action does at `state` what its finite proposal does.
+
+    Within AS_PROPOSED_TOLERANCE, in the terms of `effective_actions`.
+    """
     gap = effective_actions(world, state, actions) - effective_actions(world, state, proposed)
     finite = jnp.all(jnp.isfinite(proposed), axis=-1)
     return finite & jnp.all(jnp.abs(gap) <= AS_PROPOSED_TOLERANCE, axis=-1)

@@ -1,5 +1,7 @@
-"""ORCA for the car world, through the RVO2 library (van den Berg, Guy, Lin and Manocha,
-"Reciprocal n-body collision avoidance", ISRR 2009; Python bindings: the `pyrvo` package).
+"""ORCA for the car world, through the RVO2 library.
+
+ORCA: van den Berg, Guy, Lin and Manocha, "Reciprocal n-body collision avoidance", ISRR
+2009; RVO2 is its authors' library, here through its Python bindings, the `pyrvo` package.
 
 Each decision builds an RVO2 simulator of the current scene and runs its one ORCA step:
 
@@ -133,7 +135,9 @@ def _batched(params: OrcaParameters, *arrays: np.ndarray) -> np.ndarray:
     """`orca_velocities` over the leading axes the arrays share (broadcast)."""
     cores = [a.shape[-2:] for a in arrays]
     batch = np.broadcast_shapes(*(a.shape[:-2] for a in arrays))
-    flat = [np.broadcast_to(a, batch + c).reshape(-1, *c) for a, c in zip(arrays, cores, strict=True)]
+    flat = [
+        np.broadcast_to(a, batch + c).reshape(-1, *c) for a, c in zip(arrays, cores, strict=True)
+    ]
     out = np.stack([orca_velocities(params, *scene) for scene in zip(*flat, strict=True)])
     return out.reshape(*batch, arrays[0].shape[-2], 2)
 
