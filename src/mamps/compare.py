@@ -28,11 +28,11 @@ class CompareCommand:
     """Compare MAMPS with CBF-QP and ORCA on paired episodes (table, JSON, CSV and plot).
 
     The default is a quick run; the full comparison of docs/filters.md is
-    `mamps compare --episodes 500 --large 64,256 --large-episodes 20`.
+    `mamps compare --episodes 500 --large 64,256` (docs/filters.md).
     """
 
     settings: str = "3A3O,3A4O,4A3O,4A4O"
-    """Comma-separated paper settings (e.g. 4A4O)."""
+    """Comma-separated paper settings (e.g. 4A4O; empty: none, for --large alone)."""
     policies: str = "goal,maddpg-shielded,maddpg"
     """Comma-separated policies run in every setting."""
     methods: str = "none,mamps,cbf,cbf-dec,orca"
@@ -43,8 +43,8 @@ class CompareCommand:
     """Comma-separated N for the goal policy at the 4A4O density (e.g. 64,256; empty: none)."""
     large_methods: str = "none,mamps,cbf-dec,orca"
     """Methods at the larger N (the centralised cbf supports N <= 16)."""
-    large_episodes: int = 10
-    """Paired episodes at each larger N."""
+    large_episodes: str = "8,4"
+    """Paired episodes at each larger N: one number, or one per N of --large."""
     alphas: str = str(DEFAULT_ALPHA)
     """Comma-separated class-K gains of the CBF-QP filters (each gives its own rows)."""
     seed: int = 0
@@ -101,7 +101,7 @@ def plan(cmd: CompareCommand) -> list[tuple[CarWorld, str, tuple[str, ...], int]
     from mamps.experiments import _check_episodes, parse_methods, parse_settings
     from mamps.named import POLICIES
 
-    settings = parse_settings(cmd.settings)
+    settings = parse_settings(cmd.settings) if cmd.settings.strip() else ()
     methods = parse_methods(cmd.methods)
     large_methods = parse_methods(cmd.large_methods)
     policies = _names("--policies", cmd.policies)
@@ -109,12 +109,21 @@ def plan(cmd: CompareCommand) -> list[tuple[CarWorld, str, tuple[str, ...], int]
     if bad:
         raise ValueError(f"--policies: unknown policy {', '.join(bad)}; choose from {POLICIES}.")
     _check_episodes(cmd.episodes)
-    _check_episodes(cmd.large_episodes)
     large = _numbers("--large", cmd.large, int)
+    counts = _numbers("--large-episodes", cmd.large_episodes, int)
+    if large and len(counts) == 1:
+        counts *= len(large)
+    if large and len(counts) != len(large):
+        raise ValueError(
+            f"--large-episodes {cmd.large_episodes!r}: give one number or one per N of "
+            f"--large {cmd.large!r}."
+        )
     groups = [
         (paper_world(a, o, p), p, methods, cmd.episodes) for a, o in settings for p in policies
     ]
-    groups += [(large_world(n), "goal", large_methods, cmd.large_episodes) for n in large]
+    groups += [
+        (large_world(n), "goal", large_methods, e) for n, e in zip(large, counts, strict=False)
+    ]
     return groups
 
 
