@@ -65,7 +65,7 @@ def solved(request):
 
 def test_the_qp_constraints_hold_at_its_solution(solved):
     filt, states, proposed, sol, actions, info = solved
-    lower, upper = jax.vmap(lambda s: cbf_module._bounds(WORLD, s))(states)
+    lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     u = np.asarray(sol.u)
     assert np.all(sol.solved)
     assert np.all(u >= np.asarray(lower) - 1e-4) and np.all(u <= np.asarray(upper) + 1e-4)
@@ -93,7 +93,7 @@ def test_the_qp_constraints_hold_at_its_solution(solved):
 def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
     filt, states, proposed, sol, actions, info = solved
     u_ref = jax.vmap(lambda p: cbf_module.to_inputs(WORLD, p))(proposed)
-    lower, upper = jax.vmap(lambda s: cbf_module._bounds(WORLD, s))(states)
+    lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     rows = np.einsum("bcn,bn->bc", sol.coeffs, np.asarray(u_ref).reshape(BATCH, -1)) + sol.rhs
     in_box = np.all((u_ref >= lower) & (u_ref <= upper), axis=(1, 2))
     kept = np.all(rows >= 0, axis=1) & in_box

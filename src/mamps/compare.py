@@ -98,7 +98,7 @@ def _numbers(flag: str, value: str, kind: type) -> list[Any]:
 
 def plan(cmd: CompareCommand) -> list[tuple[CarWorld, str, tuple[str, ...], int]]:
     """(world, policy, methods, episodes) of each row group, every input checked first."""
-    from mamps.experiments import _check_episodes, parse_methods, parse_settings
+    from mamps.experiments import parse_methods, parse_settings
     from mamps.named import POLICIES
 
     settings = parse_settings(cmd.settings) if cmd.settings.strip() else ()
@@ -108,7 +108,7 @@ def plan(cmd: CompareCommand) -> list[tuple[CarWorld, str, tuple[str, ...], int]
     bad = [p for p in policies if p not in POLICIES]
     if bad:
         raise ValueError(f"--policies: unknown policy {', '.join(bad)}; choose from {POLICIES}.")
-    _check_episodes(cmd.episodes)
+    _numbers("--episodes", str(cmd.episodes), int)
     large = _numbers("--large", cmd.large, int)
     counts = _numbers("--large-episodes", cmd.large_episodes, int)
     if large and len(counts) == 1:

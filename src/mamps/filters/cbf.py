@@ -120,7 +120,7 @@ def _pair_terms(
     return own, jnp.where(is_car, theirs, 0.0), drift
 
 
-def _bounds(world: CarWorld, state: CarState) -> tuple[Array, Array]:
+def input_bounds(world: CarWorld, state: CarState) -> tuple[Array, Array]:
     """(lower, upper) (N, 2) on u: the box, tightened by what one step does to the speed."""
     v = state.speeds
     reach = world.max_accel * world.dt
@@ -256,7 +256,7 @@ def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: floa
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     pairs += [(i, n + k) for i in range(n) for k in range(m)]
     if not pairs:
-        lower, upper = _bounds(world, state)
+        lower, upper = input_bounds(world, state)
         u = jnp.clip(u_ref, lower, upper)
         ok = jnp.ones(n, bool)
         return QPSolution(u, jnp.zeros(0), jnp.zeros((0, 2 * n)), jnp.zeros(0), ok, ok)
@@ -268,7 +268,7 @@ def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: floa
     coeffs = coeffs.at[rows, ii].add(own)
     coeffs = coeffs.at[rows, jnp.minimum(jj, n - 1)].add(theirs)
     coeffs = coeffs.reshape(len(pairs), 2 * n)
-    lower, upper = _bounds(world, state)
+    lower, upper = input_bounds(world, state)
     u, slack, ok = _qp(u_ref.ravel(), coeffs, drift, lower.ravel(), upper.ravel())
     feasible = ok & jnp.all(slack <= SLACK_TOLERANCE)
     return QPSolution(
@@ -296,7 +296,7 @@ def decentral_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: fl
     """The decentralised QPs: car i's inputs, its k nearest neighbours, shared responsibility."""
     n = world.n_agents
     k = min(NEIGHBOURS, n - 1 + world.n_obstacles)
-    lower, upper = _bounds(world, state)
+    lower, upper = input_bounds(world, state)
     if k == 0:
         u = jnp.clip(u_ref, lower, upper)
         ok = jnp.ones(n, bool)
