@@ -208,6 +208,7 @@ def test_unknown_and_unsupported_methods_are_refused():
     assert make_filter(WORLD, None) is None
 
 
+@pytest.mark.slow
 def test_the_commands_run_the_filters(tmp_path, capsys):
     report = tmp_path / "rows.json"
     main(

@@ -27,7 +27,9 @@ def main() -> None:
         folder = HERE / name
         if not (folder / "compare.json").is_file():
             continue
-        rows += json.loads((folder / "compare.json").read_text())["rows"]
+        run = json.loads((folder / "compare.json").read_text())["rows"]
+        # the large-N runs also hold a few 4A4O episodes, for decision times in one run
+        rows += [r for r in run if not name.startswith("n") or r["agents"] > 4]
         made = (folder / "compare.md").read_text().split("Produced by `")[1].split("`")[0]
         commands.append(f"- {name}/: `{made}`")
     (HERE / "compare.md").write_text(
