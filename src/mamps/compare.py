@@ -27,8 +27,8 @@ from mamps.outputs import output_folder
 class CompareCommand:
     """Compare MAMPS with CBF-QP and ORCA on paired episodes (table, JSON, CSV and plot).
 
-    The default is a quick run; the full comparison of docs/filters.md is
-    `mamps compare --episodes 500 --large 64,256` (docs/filters.md).
+    The default is a quick run (20 episodes per setting and policy, no larger N); the full
+    comparison is `mamps compare --episodes 500 --large 64,256` (docs/filters.md).
     """
 
     settings: str = "3A3O,3A4O,4A3O,4A4O"
