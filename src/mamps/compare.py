@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shlex
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -170,7 +171,7 @@ def command_line(cmd: CompareCommand) -> str:
             continue
         value = getattr(cmd, field.name)
         if value != getattr(default, field.name):
-            parts.append(f"--{field.name.replace('_', '-')} {value}")
+            parts.append(f"--{field.name.replace('_', '-')} {shlex.quote(str(value))}")
     return " ".join(parts)
 
 
