@@ -2,6 +2,13 @@
 preset) and of batched evaluation episodes (unshielded and under MAMPS).
 
 Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --iters 20]
+       .venv/bin/python benchmarks/train_speed.py --local [--iters 5]
+
+`--local` compares the trainers of docs/local_policy.md instead: the PPO trainer of the
+shared local actor (the shipped `local` policy's configuration) and MADDPG's default preset
+(shared networks, full observations), both collecting under MAMPS with the planned backup
+in the world of 8 cars and 8 obstacles at the 4A4O density (arena half-width sqrt(8)/2),
+and prints their ratio. An env step is one step of one world, all its cars.
 
 The first line says which JAX CPU dispatch the timings ran under: synchronous (the default
 of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's default).
@@ -10,7 +17,10 @@ of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's def
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import time
+from pathlib import Path
 
 import jax
 
@@ -41,6 +51,46 @@ def measure(name: str, world: CarWorld, iters: int) -> None:
     )
 
 
+def timed(iteration, state, iters: int) -> tuple[float, object]:  # noqa: ANN001
+    """Seconds of `iters` iterations after one compiling call, and the final state."""
+    state, _ = iteration(state)
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        state, _ = iteration(state)
+    jax.block_until_ready(state)
+    return time.perf_counter() - t0, state
+
+
+def measure_local(iters: int) -> None:
+    """Env steps/s of PPO (the shipped `local` config) and MADDPG under MAMPS at 8A8O."""
+    from mamps.ppo import PPOConfig
+    from mamps.ppo import train as ppo_train
+
+    base = CarWorld(
+        n_agents=8, n_obstacles=8, arena_half_width=math.sqrt(8) / 2, backup_policy="planned"
+    )
+    shipped = Path(mamps.__file__).parent / "policies" / "local" / "config.json"
+    ppo_cfg = PPOConfig(**json.loads(shipped.read_text())["train"])
+    local = CarWorld(**{**base.__dict__, "observation": "local"})
+    ppo_s, _ = timed(
+        ppo_train.make_iteration(local, ppo_cfg), ppo_train.init_state(local, ppo_cfg), iters
+    )
+    ppo_rate = iters * ppo_cfg.steps_per_iter / ppo_s
+    cfg = preset("default", base.n_agents, warmup_steps=0, shield="mamps")
+    maddpg_s, _ = timed(make_iteration(base, cfg), init_state(base, cfg), iters)
+    maddpg_rate = iters * cfg.steps_per_iter / maddpg_s
+    print(
+        f"ppo local 8A8O mamps (planned): {ppo_rate:8.0f} env-steps/s "
+        f"({ppo_cfg.n_envs} worlds x {ppo_cfg.rollout_steps} steps, {ppo_cfg.epochs} epochs)"
+    )
+    print(
+        f"maddpg default 8A8O mamps (planned): {maddpg_rate:8.0f} env-steps/s "
+        f"({cfg.n_envs} worlds x {cfg.rollout_steps} steps, {cfg.updates_per_iter} updates)"
+    )
+    print(f"ratio ppo / maddpg: {ppo_rate / maddpg_rate:.1f}")
+
+
 def measure_evaluation(world: CarWorld, method: str, episodes: int, repeats: int) -> None:
     """Env steps/s of `episodes` batched episodes of the goal policy (compiled once)."""
     shield = None if method == "unshielded" else Shield(world, method)
@@ -66,10 +116,14 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--repeats", type=int, default=3, help="timed evaluation runs")
+    parser.add_argument("--local", action="store_true", help="PPO (local) against MADDPG")
     args = parser.parse_args()
     mamps.configure_cpu()
     dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
     print(f"# JAX CPU dispatch: {dispatch}")
+    if args.local:
+        measure_local(args.iters)
+        return
     world = CarWorld(n_agents=args.agents, n_obstacles=args.obstacles)
     for name in ("default", "paper"):
         measure(name, world, args.iters)

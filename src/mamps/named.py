@@ -18,9 +18,18 @@ from mamps.episode import Policy
 SETTINGS: tuple[tuple[int, int], ...] = ((3, 3), (3, 4), (4, 3), (4, 4))
 """The paper's settings, (agents, obstacles): those of its experiment and of the shipped
 policies."""
-POLICIES: tuple[str, ...] = ("maddpg", "maddpg-shielded", "random", "adversarial", "nan", "goal")
-"""Policy names: the shipped MADDPG policies (trained without / with the shield) and the
-scripted ones of `mamps.baselines`."""
+POLICIES: tuple[str, ...] = (
+    "maddpg",
+    "maddpg-shielded",
+    "local",
+    "random",
+    "adversarial",
+    "nan",
+    "goal",
+)
+"""Policy names: the shipped MADDPG policies (trained without / with the shield), the shipped
+shared local policy (any number of cars; docs/local_policy.md) and the scripted ones of
+`mamps.baselines`."""
 
 
 def policy_file(name: str) -> Path | None:
@@ -48,19 +57,26 @@ def policy_file(name: str) -> Path | None:
 
 
 def make_policy(name: str, world: CarWorld) -> Policy:
-    """A policy by name, scripted, shipped (`maddpg`) or from a checkpoint.
+    """A policy by name, scripted, shipped (`maddpg`, `local`) or from a checkpoint.
 
     `maddpg` is the shipped checkpoint for this setting (`maddpg-shielded`: the one trained
-    under the shield); it and a checkpoint path or run folder (see `policy_file`) must have
-    been trained in `world` (up to the fields a policy does not read, such as the backup).
+    under the shield); it and a MADDPG checkpoint path or run folder (see `policy_file`) must
+    have been trained in `world` (up to the fields a policy does not read, such as the
+    backup). `local` (and a PPO checkpoint or run) runs in a world of any size: it observes
+    `world` with its own local observation options (`mamps.ppo.policy.observing_world`).
     """
     from mamps.maddpg import checkpoint as ckpt
     from mamps.maddpg import load_policy, load_policy_file
     from mamps.maddpg.policy import shipped_policy_path
+    from mamps.ppo.policy import is_ppo_file, local_policy_file, shipped_local_path
 
     path = policy_file(name)
     if path is not None:
+        if is_ppo_file(path):
+            return local_policy_file(path, world)
         return observation_policy(world, load_policy_file(path, world))
+    if name == "local":
+        return local_policy_file(shipped_local_path(), world)
     if name in ("maddpg", "maddpg-shielded"):
         shielded = name == "maddpg-shielded"
         policy = load_policy(world.n_agents, world.n_obstacles, shielded=shielded)

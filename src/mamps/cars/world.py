@@ -76,6 +76,17 @@ class CarWorld:
     observation_frame: Literal["body", "world"] = "body"
     """Frame of the relative vectors in `observe`: "body" (the car's own: ahead, left) or
     "world" (MPE's). MADDPG learns goal reaching several times faster in the body frame."""
+    observation: Literal["full", "local"] = "full"
+    """What `observe` returns: "full" (every car and obstacle in index order, MADDPG's; its
+    size depends on N and M) or "local" (each car's own terms, its goal, and its
+    `observed_neighbours` nearest cars and nearest obstacles within `sensing_radius`, with a
+    mask for empty slots: the same size at every N; `mamps.cars.task.observe_local`)."""
+    observed_neighbours: int = 4
+    """K of the local observation: slots for the nearest cars, and as many for the nearest
+    obstacles."""
+    sensing_radius: float = 1.0
+    """The local observation sees cars and obstacles whose centres lie within this distance
+    (m) of the car's centre; farther slots are empty (masked)."""
     backup_policy: BackupName = "swerve"
     """The shield's backup (`backup`): "brake" is the paper's (full braking, straight);
     "swerve" steers fully away from the nearest robot or obstacle ahead while it brakes, so
@@ -131,6 +142,8 @@ class CarWorld:
     @property
     def obs_dim(self) -> int:
         """Per-agent observation size (see `observe`)."""
+        if self.observation == "local":
+            return task.local_obs_dim(self.observed_neighbours)
         return 7 + 4 * (self.n_agents - 1) + 2 * self.n_obstacles
 
     @property
@@ -336,7 +349,12 @@ class CarWorld:
 
     @compiled_when_eager
     def observe(self, state: CarState) -> Array:
-        """(N, obs_dim) egocentric per-agent features (see `mamps.cars.task.observe`)."""
+        """(N, obs_dim) egocentric per-agent features (see `mamps.cars.task.observe`).
+
+        observation="local": `mamps.cars.task.observe_local` (K nearest cars and obstacles).
+        """
+        if self.observation == "local":
+            return task.observe_local(self, state)
         return task.observe(self, state)
 
     @compiled_when_eager
@@ -444,6 +462,28 @@ def _validate(world: CarWorld) -> None:
         "observation_frame",
         world.observation_frame,
         '"body" or "world"',
+    )
+    _check(
+        world.observation in ("full", "local"),
+        "observation",
+        world.observation,
+        '"full" or "local"',
+    )
+    _check(
+        isinstance(world.observed_neighbours, int)
+        and not isinstance(world.observed_neighbours, bool)
+        and world.observed_neighbours >= 1,
+        "observed_neighbours",
+        world.observed_neighbours,
+        "an integer >= 1 (slots for the nearest cars and obstacles)",
+    )
+    _check(
+        isinstance(world.sensing_radius, int | float)
+        and math.isfinite(world.sensing_radius)
+        and world.sensing_radius > 0,
+        "sensing_radius",
+        world.sensing_radius,
+        "a finite number > 0 (metres)",
     )
     max_clearance = max(world.agent_clearance, world.obstacle_clearance, 2 * world.obstacle_radius)
     side = 2 * (world.arena_half_width - max(world.robot_radius, world.obstacle_radius))

@@ -13,7 +13,7 @@ import hashlib
 import io
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -52,15 +52,19 @@ class Header:
         return TrainConfig(**self.train)
 
 
-def save(path: Path, tree: Any, header: Header) -> Path:
-    """Write `tree` with `header` to `path` atomically (a temporary file, then a rename)."""
+def save(path: Path, tree: Any, header: Header, fmt: str = FORMAT) -> Path:
+    """Write `tree` with `header` to `path` atomically (a temporary file, then a rename).
+
+    `fmt` names the trainer whose file this is (`FORMAT`: MADDPG's; `mamps.ppo` writes its
+    own, with its own trainer config in `header.train`).
+    """
     if header.kind not in KINDS:
         raise ValueError(f"checkpoint kind {header.kind!r} is not one of {KINDS}.")
     payload = io.BytesIO()
     eqx.tree_serialise_leaves(payload, tree)
     data = payload.getvalue()
     meta = {
-        "format": FORMAT,
+        "format": fmt,
         "version": VERSION,
         **dataclasses.asdict(header),
         "payload_bytes": len(data),
@@ -75,8 +79,13 @@ def save(path: Path, tree: Any, header: Header) -> Path:
     return path
 
 
-def read_header(path: Path) -> tuple[Header, bytes]:
-    """The header and the verified payload of a checkpoint file."""
+def read_header(
+    path: Path, fmt: str = FORMAT, train_class: Callable[..., Any] = TrainConfig
+) -> tuple[Header, bytes]:
+    """The header and the verified payload of a checkpoint file of format `fmt`.
+
+    `train_class(**header.train)` validates the trainer config (MADDPG's `TrainConfig`).
+    """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist.")
@@ -91,9 +100,9 @@ def read_header(path: Path) -> tuple[Header, bytes]:
             f"checkpoint {path} is corrupted or not a mamps checkpoint: its "
             f"header is unreadable ({err})."
         ) from None
-    if meta.get("format") != FORMAT:
+    if meta.get("format") != fmt:
         raise ValueError(
-            f"checkpoint {path} is not a {FORMAT} checkpoint (format={meta.get('format')!r})."
+            f"checkpoint {path} is not a {fmt} checkpoint (format={meta.get('format')!r})."
         )
     if meta.get("version") != VERSION:
         raise ValueError(
@@ -116,7 +125,7 @@ def read_header(path: Path) -> tuple[Header, bytes]:
             updates=int(meta["updates"]),
         )
         header.world_config()
-        header.train_config()
+        train_class(**header.train)
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"checkpoint {path} has an invalid header: {err}.") from None
     if header.kind not in KINDS:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -69,6 +69,17 @@ class TrainCommand:
     """Stop (checkpointed, resumable) after this many minutes of training."""
     max_cpu_minutes: float | None = None
     """Stop (checkpointed, resumable) after this much CPU time (all cores, across resumes)."""
+    algorithm: Literal["maddpg", "ppo"] = "maddpg"
+    """maddpg: actors for this setting over full observations (the trainer flags above);
+    ppo: one shared actor over each car's local observation, for worlds of any size, trained
+    by PPO (docs/local_policy.md; its settings come from --ppo-config, --steps does not apply)."""
+    ppo_config: Path | None = None
+    """With --algorithm ppo: a JSON file of `mamps.ppo.PPOConfig` fields (a run's
+    config.json, whose "train" entry is used, or a plain object); unset: the defaults."""
+    observed_neighbours: int = 4
+    """With --algorithm ppo: K, the nearest cars and obstacles each car observes."""
+    sensing_radius: float = 1.0
+    """With --algorithm ppo: the radius (m) of the local observation."""
 
 
 def train_default(args: Sequence[str]) -> TrainCommand:
@@ -111,6 +122,8 @@ def train_command(cmd: TrainCommand) -> Path:
 
     fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
     fields["disturbance"] = cmd.disturbance
+    if cmd.algorithm == "ppo":
+        return _train_ppo(cmd, fields)
     world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
     cfg = cmd.trainer.config()
     limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}
@@ -129,4 +142,58 @@ def train_command(cmd: TrainCommand) -> Path:
     )
     steps, updates = int(state.env_steps), int(state.updates)
     print(f"trained {steps} env steps, {updates} updates; wrote {cmd.out}")
+    return Path(cmd.out)
+
+
+def _train_ppo(cmd: TrainCommand, fields: dict[str, Any]) -> Path:
+    """`mamps train --algorithm ppo`: the shared local actor (`mamps.ppo.run.train`)."""
+    import json
+
+    from mamps.ppo import PPOConfig
+    from mamps.ppo.run import train
+
+    if cmd.max_cpu_minutes is not None:
+        raise ValueError("--max-cpu-minutes applies to MADDPG; use --max-minutes with ppo.")
+    if cmd.max_minutes is not None and not cmd.max_minutes > 0:
+        raise ValueError(f"--max-minutes {cmd.max_minutes!r} is invalid: it must be > 0.")
+    values: dict[str, Any] = {}
+    if cmd.ppo_config is not None:
+        try:
+            values = json.loads(Path(cmd.ppo_config).read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(f"--ppo-config {cmd.ppo_config}: unreadable ({err}).") from None
+        values = values.get("train", values) if isinstance(values, dict) else values
+        if not isinstance(values, dict):
+            raise ValueError(f"--ppo-config {cmd.ppo_config} is not a JSON object.")
+    try:
+        cfg = PPOConfig(**values)
+    except TypeError as err:
+        raise ValueError(f"--ppo-config {cmd.ppo_config}: {err}.") from None
+    try:
+        world = build_world(
+            n_agents=cmd.agents,
+            n_obstacles=cmd.obstacles,
+            observation="local",
+            observed_neighbours=cmd.observed_neighbours,
+            sensing_radius=cmd.sensing_radius,
+            **fields,
+        )
+    except ValueError as err:
+        local = {
+            "observed_neighbours": "--observed-neighbours",
+            "sensing_radius": "--sensing-radius",
+        }
+        raise ValueError(flag_message(str(err), local)) from None
+    state = train(
+        world,
+        cfg,
+        Path(cmd.out),
+        resume=cmd.resume,
+        force=cmd.force,
+        progress=cmd.progress,
+        max_seconds=None if cmd.max_minutes is None else 60 * cmd.max_minutes,
+    )
+    print(
+        f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {cmd.out}"
+    )
     return Path(cmd.out)

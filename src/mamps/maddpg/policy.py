@@ -77,13 +77,29 @@ def shipped_world(n_agents: int, n_obstacles: int, shielded: bool = False) -> Ca
     return ckpt.read_header(path)[0].world_config()
 
 
-def load_policy(n_agents: int, n_obstacles: int, shielded: bool = False) -> Actor:
+def load_policy(
+    n_agents: int | str, n_obstacles: int | None = None, shielded: bool = False
+) -> Actor:
     """The shipped MADDPG policy for N agents and M obstacles in the default CarWorld.
 
     `shielded=False`: trained without a shield (the paper's recipe); `shielded=True`: trained
     under the MAMPS shield (see docs/training.md). Returns a pure, jit-able function
     `observations (N, obs_dim) -> actions (N, 2)`.
+
+    `load_policy("local")`: the shipped shared local policy (`mamps.ppo.policy`), for the
+    local observations of a world of any size (docs/local_policy.md).
     """
+    if n_agents == "local":
+        if n_obstacles is not None or shielded:
+            raise ValueError('load_policy("local") takes no setting: it runs at any N and M.')
+        from mamps.ppo.policy import load_local_policy
+
+        return load_local_policy()
+    if not isinstance(n_agents, int) or isinstance(n_agents, bool) or n_obstacles is None:
+        raise ValueError(
+            f"load_policy({n_agents!r}, {n_obstacles!r}): give the setting as two integers "
+            '(agents, obstacles), or "local" for the shared local policy.'
+        )
     path = _shipped(n_agents, n_obstacles, shielded)
     return load_policy_file(path, CarWorld(n_agents=n_agents, n_obstacles=n_obstacles))
 

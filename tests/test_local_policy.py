@@ -1,0 +1,186 @@
+"""The local observation, the shared deep-sets actor, the PPO trainer and the `local` policy.
+
+Layers: hand-computed values (a small scene's observation), properties (permutations of the
+other cars and of the slots), exact determinism (a resumed run continues bit for bit), and
+the shipped policy at N = 3 and N = 64; bad options get a clear error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mamps
+from mamps.cars import CarWorld
+from mamps.cars.task import CAR_SLOT, OBSTACLE_SLOT, OWN_FEATURES, local_obs_dim
+from mamps.named import make_policy
+from mamps.ppo import PPOConfig
+from mamps.ppo.networks import ActorCritic, split_local
+from mamps.ppo.policy import observing_world, shipped_local_world
+from mamps.ppo.run import load_state, save_state
+from mamps.ppo.train import init_state, make_iteration
+
+K = 3
+LOCAL = CarWorld(
+    n_agents=6,
+    n_obstacles=5,
+    arena_half_width=1.5,
+    observation="local",
+    observed_neighbours=K,
+    sensing_radius=1.0,
+)
+
+
+def moving_state(world: CarWorld, seed: int) -> mamps.CarState:
+    """A reset state with random speeds, so that relative velocities are not all zero."""
+    state = world.reset(jax.random.key(seed))
+    speeds = jax.random.uniform(jax.random.key(seed + 1), (world.n_agents,), maxval=2.0)
+    return eqx.tree_at(lambda s: s.agents, state, state.agents.at[:, 2].set(speeds))
+
+
+def test_hand_computed_scene() -> None:
+    world = CarWorld(
+        n_agents=3, n_obstacles=1, arena_half_width=2.0, observation="local",
+        observed_neighbours=2, sensing_radius=1.0,
+    )  # fmt: skip
+    state = world.make_state(
+        [[0, 0, 1, 0], [0.5, 0, 0, math.pi / 2], [0, 3, 0, 0]],
+        [[1, 1], [0, 0], [0, 3.5]],
+        [[0, -0.5]],
+    )
+    obs = np.asarray(world.observe(state))
+    assert obs.shape == (3, local_obs_dim(2)) == (3, world.obs_dim)
+    s2 = math.sqrt(0.5)
+    # car 0: speed 1 heading 0; goal at (1, 1); car 1 ahead at 0.5 (at rest: rel. velocity
+    # -1 ahead); car 2 is 3 m away (masked); the obstacle 0.5 m to its right.
+    want0 = [1, 1, 0, s2, s2, math.sqrt(2), 0.5, 0, -1, 0, 1, 0, 0, 0, 0, 0, 0, -0.5, 1, 0, 0, 0]
+    # car 1 faces +y: car 0 lies 0.5 m to its left (rel. velocity 1 m/s to its right, -y
+    # in its frame); its goal, at car 0's position, to its left too; the obstacle behind-left.
+    want1 = [0, 0, 1, 0, 1, 0.5, 0, 0.5, 0, -1, 1, 0, 0, 0, 0, 0, -0.5, 0.5, 1, 0, 0, 0]
+    # car 2 sees nobody within 1 m: every slot empty.
+    want2 = [0, 1, 0, 0, 1, 0.5] + [0] * 16
+    np.testing.assert_allclose(obs, [want0, want1, want2], atol=1e-6)
+
+
+def test_same_size_at_every_n() -> None:
+    for n in (1, 3, 64):
+        world = CarWorld(
+            n_agents=n, n_obstacles=n, arena_half_width=max(1.0, math.sqrt(n) / 2) + 0.5,
+            observation="local", observed_neighbours=K,
+        )  # fmt: skip
+        obs = world.observe(world.reset(jax.random.key(0)))
+        assert world.obs_dim == LOCAL.obs_dim == OWN_FEATURES + K * (CAR_SLOT + OBSTACLE_SLOT)
+        assert obs.shape == (n, LOCAL.obs_dim)
+        assert bool(jnp.all(jnp.isfinite(obs)))
+
+
+def test_permutation_equivariant_and_masked() -> None:
+    state = moving_state(LOCAL, 3)
+    obs = np.asarray(LOCAL.observe(state))
+    perm = np.array([4, 2, 0, 5, 1, 3])
+    permuted = eqx.tree_at(
+        lambda s: (s.agents, s.goals, s.obstacles),
+        state,
+        (state.agents[perm], state.goals[perm], state.obstacles[::-1]),
+    )
+    np.testing.assert_array_equal(np.asarray(LOCAL.observe(permuted)), obs[perm])
+    # The mask counts exactly the others within the radius, nearest first; empty slots are 0.
+    p, z = np.asarray(state.positions), np.asarray(state.obstacles)
+    for i in range(LOCAL.n_agents):
+        _, cars, obstacles = (np.asarray(a) for a in split_local(jnp.asarray(obs[i])))
+        d_cars = np.sort(np.delete(np.linalg.norm(p - p[i], axis=1), i))
+        d_obs = np.sort(np.linalg.norm(z - p[i], axis=1))
+        for slots, d in ((cars, d_cars), (obstacles, d_obs)):
+            inside = min(K, int(np.sum(d <= LOCAL.sensing_radius)))
+            np.testing.assert_array_equal(slots[:, -1], [1] * inside + [0] * (K - inside))
+            assert np.all(slots[inside:] == 0)
+            seen = np.linalg.norm(slots[:inside, :2], axis=1)
+            np.testing.assert_allclose(seen, d[:inside], rtol=1e-5, atol=1e-6)
+
+
+def test_actor_is_invariant_to_slot_order() -> None:
+    net = ActorCritic(LOCAL, 16, -0.5, jax.random.key(1))
+    obs = LOCAL.observe(moving_state(LOCAL, 4))
+    own, cars, obstacles = jax.vmap(split_local)(obs)
+    shuffled = jnp.concatenate(
+        [own, cars[:, ::-1].reshape(len(obs), -1), obstacles[:, [1, 2, 0]].reshape(len(obs), -1)],
+        axis=1,
+    )
+    assert not bool(jnp.all(shuffled == obs))
+    np.testing.assert_allclose(net.act(shuffled), net.act(obs), rtol=1e-6, atol=1e-6)
+    values = jax.vmap(net.value)
+    np.testing.assert_allclose(values(shuffled), values(obs), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.xdist_group("ppo_trainer")
+def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
+    world = CarWorld(
+        n_agents=3, n_obstacles=2, arena_half_width=1.0, observation="local",
+        observed_neighbours=2, episode_steps=6, backup_policy="planned",
+    )  # fmt: skip
+    cfg = PPOConfig(n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2)
+    iteration = make_iteration(world, cfg)
+    state, first = iteration(init_state(world, cfg))
+    save_state(tmp_path / "checkpoint.eqx", world, cfg, state)
+    straight, metrics = iteration(state)
+    resumed, _ = iteration(load_state(tmp_path / "checkpoint.eqx", world, cfg))
+    assert int(straight.env_steps) == 16 and int(straight.updates) == 8
+    assert int(metrics.finished) >= 2  # the 6-step episodes ended and the worlds reset
+    for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not bool(first.non_finite) and not bool(metrics.non_finite)
+    before, after = jax.tree.leaves(state.net), jax.tree.leaves(straight.net)
+    assert any(not np.array_equal(a, b) for a, b in zip(before, after, strict=True))
+    with pytest.raises(ValueError, match="another trainer config"):
+        load_state(tmp_path / "checkpoint.eqx", world, PPOConfig(n_envs=2, rollout_steps=4))
+    with pytest.raises(ValueError, match="different setting"):
+        load_state(
+            tmp_path / "checkpoint.eqx", dataclasses.replace(world, observed_neighbours=3), cfg
+        )
+
+
+@pytest.mark.parametrize("n", [3, 64])
+def test_shipped_local_policy_runs_at_any_n(n: int) -> None:
+    actor = mamps.load_policy("local")
+    world = CarWorld(
+        n_agents=n, n_obstacles=n, arena_half_width=max(1.0, math.sqrt(n) / 2),
+        backup_policy="planned",
+    )  # fmt: skip
+    state = world.reset(jax.random.key(n))
+    policy = make_policy("local", world)
+    actions = policy(state, jax.random.key(0))
+    local = observing_world(shipped_local_world(), world)
+    assert local.observation == "local" and local.obs_dim == shipped_local_world().obs_dim
+    np.testing.assert_array_equal(np.asarray(actions), np.asarray(actor(local.observe(state))))
+    assert actions.shape == (n, 2) and bool(jnp.all(jnp.isfinite(actions)))
+    assert bool(jnp.all(jnp.abs(actions) <= jnp.asarray([world.max_accel, world.max_steer])))
+
+
+def test_bad_options_are_refused() -> None:
+    for k in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="observed_neighbours"):
+            CarWorld(observation="local", observed_neighbours=k)  # type: ignore[arg-type]
+    for r in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="sensing_radius"):
+            CarWorld(observation="local", sensing_radius=r)
+    with pytest.raises(ValueError, match="observation"):
+        CarWorld(observation="partial")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="observation='local'"):
+        init_state(CarWorld(), PPOConfig())
+    with pytest.raises(ValueError, match="minibatches"):
+        make_iteration(LOCAL, PPOConfig(n_envs=1, rollout_steps=1, minibatches=4))
+    for bad in ({"n_envs": 0}, {"lr": -1.0}, {"gamma": 1.5}, {"shield": "exact"}):
+        with pytest.raises(ValueError):
+            PPOConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="no setting"):
+        mamps.load_policy("local", 3)
+    with pytest.raises(ValueError, match="observed_neighbours"):
+        observing_world(shipped_local_world(), CarWorld(observation="local", observed_neighbours=7))
+    with pytest.raises(ValueError, match="robot_radius"):
+        observing_world(shipped_local_world(), CarWorld(robot_radius=0.2, arena_half_width=2.0))
