@@ -47,7 +47,8 @@ class EvaluateCommand:
     """Number of obstacles M."""
     world: WorldFlags = WorldFlags()
     policy: str = "maddpg"
-    """A name (maddpg, maddpg-shielded, random, adversarial, nan, goal), a .eqx or a run folder."""
+    """A name (maddpg, maddpg-shielded, random, adversarial, nan, goal), a .eqx or a run folder.
+    "local" is the shared local policy (docs/local_policy.md), for any N."""
     methods: str = "none,naive,mamps"
     """Comma-separated shield methods: none, naive, mamps, exact."""
     episodes: int = 500
