@@ -31,7 +31,7 @@ class PPOConfig:
     """Passes over each iteration's samples."""
     minibatches: int = 4
     """Minibatches per pass (the samples are the cars of all worlds and steps)."""
-    lr: float = 3e-4
+    lr: float = 1e-3
     """Adam learning rate (actor and critic, one optimiser)."""
     max_grad_norm: float = 0.5
     """Gradients are clipped to this global norm."""
