@@ -8,7 +8,9 @@ Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --it
 shared local actor (the shipped `local` policy's configuration) and MADDPG's default preset
 (shared networks, full observations), both collecting under MAMPS with the planned backup
 in the world of 8 cars and 8 obstacles at the 4A4O density (arena half-width sqrt(8)/2),
-and prints their ratio. An env step is one step of one world, all its cars.
+and prints their ratio; then the shielded goal-policy episodes alone in that world, as many
+worlds and steps as a PPO iteration collects (what any trainer under this shield can reach).
+An env step is one step of one world, all its cars.
 
 The first line says which JAX CPU dispatch the timings ran under: synchronous (the default
 of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's default).
@@ -17,6 +19,7 @@ of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's def
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -89,6 +92,9 @@ def measure_local(iters: int) -> None:
         f"({cfg.n_envs} worlds x {cfg.rollout_steps} steps, {cfg.updates_per_iter} updates)"
     )
     print(f"ratio ppo / maddpg: {ppo_rate / maddpg_rate:.1f}")
+    # The ceiling of any trainer collecting under this shield: its episodes alone.
+    measure_evaluation(dataclasses.replace(base, episode_steps=ppo_cfg.rollout_steps), "mamps",
+                       ppo_cfg.n_envs, 3)  # fmt: skip
 
 
 def measure_evaluation(world: CarWorld, method: str, episodes: int, repeats: int) -> None:

@@ -184,3 +184,40 @@ def test_bad_options_are_refused() -> None:
         observing_world(shipped_local_world(), CarWorld(observation="local", observed_neighbours=7))
     with pytest.raises(ValueError, match="robot_radius"):
         observing_world(shipped_local_world(), CarWorld(robot_radius=0.2, arena_half_width=2.0))
+
+
+def test_train_command_refuses_bad_local_options(capsys) -> None:
+    from mamps.cli import main
+
+    for flag, value in (("--observed-neighbours", "0"), ("--sensing-radius", "-1")):
+        args = ["train", "--algorithm", "ppo", "--agents", "3", "--obstacles", "3"]
+        with pytest.raises(SystemExit) as exit_info:
+            main([*args, flag, value, "--out", "unused"])
+        assert exit_info.value.code == 2
+        assert flag in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ppo_trainer")
+def test_train_command_runs_and_resumes(tmp_path, capsys) -> None:
+    import json
+
+    from mamps.cli import main
+
+    config = tmp_path / "ppo.json"
+    small = {"n_envs": 2, "rollout_steps": 4, "minibatches": 2, "hidden_width": 8}
+    config.write_text(json.dumps({**small, "total_steps": 8, "eval_episodes": 2}))
+    out = tmp_path / "run"
+    args = ["train", "--algorithm", "ppo", "--agents", "3", "--obstacles", "2",
+            "--episode-steps", "6", "--backup", "planned", "--ppo-config", str(config),
+            "--out", str(out), "--no-progress"]  # fmt: skip
+    main(args)
+    assert {"checkpoint.eqx", "policy.eqx", "best_policy.eqx", "metrics.csv", "curve.png"} <= {
+        p.name for p in out.iterdir()
+    }
+    config.write_text(json.dumps({**small, "total_steps": 16, "eval_episodes": 2}))
+    main([*args, "--resume"])
+    assert "trained 16 env steps" in capsys.readouterr().out
+    policy = make_policy(str(out), CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5))
+    assert policy(CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5).reset(
+        jax.random.key(0)), jax.random.key(0)).shape == (5, 2)  # fmt: skip

@@ -34,12 +34,17 @@ def line(label: str, row: dict) -> str:
 
 def main() -> None:
     """Print the table."""
+    settings = ("3a3o", "3a4o", "4a3o", "4a4o")
+    for suffix in ("", "_e100"):  # 500 episodes (local); 100 paired episodes (all three)
+        print(COLUMNS)
+        print("|---|---|---|---|---|---|---|---|")
+        for setting in settings:
+            for policy in ("local", "goal", "maddpg"):
+                for row in rows(HERE / f"{policy}_{setting}{suffix}.json"):
+                    print(line(f"{setting.upper()} ({row['episodes']})", row))
+        print()
     print(COLUMNS)
     print("|---|---|---|---|---|---|---|---|")
-    for setting in ("3a3o", "3a4o", "4a3o", "4a4o"):
-        for policy in ("local", "goal", "maddpg"):
-            for row in rows(HERE / f"{policy}_{setting}.json"):
-                print(line(f"{setting.upper()} ({row['episodes']})", row))
     for n in (64, 256, 1024):
         for path in (HERE / f"local_n{n}.json", SCALE / f"goal_n{n}_planned.json"):
             for row in rows(path):
