@@ -182,6 +182,8 @@ def test_bad_options_are_refused() -> None:
         mamps.load_policy("local", 3)
     with pytest.raises(ValueError, match="observed_neighbours"):
         observing_world(shipped_local_world(), CarWorld(observation="local", observed_neighbours=7))
+    with pytest.raises(ValueError, match="world.observation"):  # a checkpoint records it
+        make_policy("maddpg", CarWorld(observation="local"))
     with pytest.raises(ValueError, match="robot_radius"):
         observing_world(shipped_local_world(), CarWorld(robot_radius=0.2, arena_half_width=2.0))
 

@@ -46,7 +46,11 @@ def main() -> None:
     print(COLUMNS)
     print("|---|---|---|---|---|---|---|---|")
     for n in (64, 256, 1024):
-        for path in (HERE / f"local_n{n}.json", SCALE / f"goal_n{n}_planned.json"):
+        for path in (
+            HERE / f"local_n{n}.json",
+            HERE / f"local_n{n}_e1.json",
+            SCALE / f"goal_n{n}_planned.json",
+        ):
             for row in rows(path):
                 print(line(f"{n} ({row['episodes']})", row))
 

@@ -157,7 +157,10 @@ POLICY_FREE_FIELDS = (
 """World fields that a policy never reads (its observations do not depend on them): the
 shield's backup and its parameters, the safety check and its margin, how the shield computes
 its checks, the disturbance bound and the episode length.
-A policy may be evaluated in a world that differs in them; a resumed training run may not."""
+A policy may be evaluated in a world that differs in them; a resumed training run may not.
+The observation's fields (`observation`, `observed_neighbours`, `sensing_radius`,
+`observation_frame`) are read by every policy and are compared; a local policy may differ in
+the world's size too (`mamps.ppo.policy.LOCAL_FREE_FIELDS`)."""
 
 
 def check_world(
