@@ -122,14 +122,14 @@ def train_command(cmd: TrainCommand) -> Path:
 
     fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
     fields["disturbance"] = cmd.disturbance
-    if cmd.algorithm == "ppo":
-        return _train_ppo(cmd, fields)
-    world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
-    cfg = cmd.trainer.config()
     limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}
     for flag, minutes in limits.items():
         if minutes is not None and not minutes > 0:
             raise ValueError(f"{flag} {minutes!r} is invalid: it must be > 0.")
+    if cmd.algorithm == "ppo":
+        return _train_ppo(cmd, fields)
+    world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
+    cfg = cmd.trainer.config()
     state = train(
         world,
         cfg,
@@ -154,8 +154,6 @@ def _train_ppo(cmd: TrainCommand, fields: dict[str, Any]) -> Path:
 
     if cmd.max_cpu_minutes is not None:
         raise ValueError("--max-cpu-minutes applies to MADDPG; use --max-minutes with ppo.")
-    if cmd.max_minutes is not None and not cmd.max_minutes > 0:
-        raise ValueError(f"--max-minutes {cmd.max_minutes!r} is invalid: it must be > 0.")
     values: dict[str, Any] = {}
     if cmd.ppo_config is not None:
         try:
