@@ -21,7 +21,6 @@ from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.command import TrainCommand
 from mamps.maddpg.config import TrainConfig, preset
 from mamps.maddpg.networks import init_actors
-from mamps.maddpg.policy import save_policy
 from mamps.options import flag_message
 from mamps.outputs import OutputExistsError, output_files, output_folder
 
@@ -52,7 +51,7 @@ def policy_file(tmp_path_factory):
     cfg = TrainConfig(hidden_width=8, hidden_layers=1)
     actors = init_actors(jax.random.PRNGKey(0), TINY_WORLD, cfg)
     header = ckpt.Header("policy", dataclasses.asdict(TINY_WORLD), cfg.to_json(), 0, 0)
-    return save_policy(path, actors, header)
+    return ckpt.save(path, actors, header)
 
 
 # ----------------------------------------------------------------------------- errors

@@ -23,7 +23,7 @@ from mamps.experiments import EvaluateCommand, _evaluation_world
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.networks import init_actors
-from mamps.maddpg.policy import load_policy_file, save_policy
+from mamps.maddpg.policy import load_policy_file
 from mamps.named import make_policy
 from mamps.options import WorldFlags
 
@@ -51,7 +51,7 @@ def policy_checkpoint(path: Path, world_fields: dict[str, Any]) -> Path:
     """An untrained policy checkpoint for WORLD whose header holds `world_fields`."""
     cfg = TrainConfig(hidden_width=8, hidden_layers=1)
     actors = init_actors(jax.random.PRNGKey(0), WORLD, cfg)
-    return save_policy(path, actors, ckpt.Header("policy", world_fields, cfg.to_json(), 0, 0))
+    return ckpt.save(path, actors, ckpt.Header("policy", world_fields, cfg.to_json(), 0, 0))
 
 
 @pytest.mark.parametrize("value", ["0", "-3"])

@@ -23,8 +23,9 @@ from mamps.named import make_policy
 from mamps.ppo import PPOConfig
 from mamps.ppo.networks import ActorCritic, split_local
 from mamps.ppo.policy import observing_world, shipped_local_world
-from mamps.ppo.run import load_state, save_state
+from mamps.ppo.run import trainer
 from mamps.ppo.train import init_state, make_iteration
+from mamps.run_folder import load_state, save_state
 
 K = 3
 LOCAL = CarWorld(
@@ -127,9 +128,9 @@ def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
     cfg = PPOConfig(n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2)
     iteration = make_iteration(world, cfg)
     state, first = iteration(init_state(world, cfg))
-    save_state(tmp_path / "checkpoint.eqx", world, cfg, state)
+    save_state(tmp_path / "checkpoint.eqx", trainer(world, cfg), world, state)
     straight, metrics = iteration(state)
-    resumed, _ = iteration(load_state(tmp_path / "checkpoint.eqx", world, cfg))
+    resumed, _ = iteration(load_state(tmp_path / "checkpoint.eqx", trainer(world, cfg), world))
     assert int(straight.env_steps) == 16 and int(straight.updates) == 8
     assert int(metrics.finished) >= 2  # the 6-step episodes ended and the worlds reset
     for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
@@ -138,11 +139,11 @@ def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
     before, after = jax.tree.leaves(state.net), jax.tree.leaves(straight.net)
     assert any(not np.array_equal(a, b) for a, b in zip(before, after, strict=True))
     with pytest.raises(ValueError, match="another trainer config"):
-        load_state(tmp_path / "checkpoint.eqx", world, PPOConfig(n_envs=2, rollout_steps=4))
+        other = PPOConfig(n_envs=2, rollout_steps=4)
+        load_state(tmp_path / "checkpoint.eqx", trainer(world, other), world)
     with pytest.raises(ValueError, match="different setting"):
-        load_state(
-            tmp_path / "checkpoint.eqx", dataclasses.replace(world, observed_neighbours=3), cfg
-        )
+        wider = dataclasses.replace(world, observed_neighbours=3)
+        load_state(tmp_path / "checkpoint.eqx", trainer(wider, cfg), wider)
 
 
 @pytest.mark.parametrize("n", [3, 64])
@@ -223,3 +224,12 @@ def test_train_command_runs_and_resumes(tmp_path, capsys) -> None:
     policy = make_policy(str(out), CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5))
     assert policy(CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5).reset(
         jax.random.key(0)), jax.random.key(0)).shape == (5, 2)  # fmt: skip
+    # `mamps evaluate` takes the run folder, in a world of another size, and says what the
+    # policy was trained under
+    row_file = tmp_path / "rows.json"
+    main(["evaluate", "--policy", str(out), "--agents", "5", "--obstacles", "1",
+          "--arena-half-width", "1.5", "--methods", "mamps", "--episodes", "2",
+          "--episode-steps", "6", "--json", str(row_file)])  # fmt: skip
+    (row,) = json.loads(row_file.read_text())["rows"]
+    assert (row["agents"], row["obstacles"], row["trained_shield"]) == (5, 1, "mamps")
+    assert row["pr_safe"] == 1.0

@@ -20,12 +20,12 @@ from mamps.maddpg import buffer as rb
 from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.buffer import Transitions
 from mamps.maddpg.config import TrainConfig, preset
-from mamps.maddpg.evaluation import eval_keys
 from mamps.maddpg.losses import actor_loss, critic_loss, critic_targets, soft_update
 from mamps.maddpg.networks import init_actors, init_critics
 from mamps.maddpg.policy import load_policy_file, policy_from_actors
 from mamps.maddpg.run import load_train_state, make_evaluator, train
 from mamps.maddpg.train import init_state, make_iteration
+from mamps.run_folder import eval_keys
 
 TINY = dict(
     hidden_width=8,
@@ -461,7 +461,7 @@ def test_cli_reward_weights_reach_the_world_and_guard_resume(tmp_path, capsys):
 
 
 def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypatch):
-    from mamps.maddpg import run
+    from mamps import run_folder as run
 
     here = run.code_version()
     assert here["git_commit"] is None or len(here["git_commit"]) == 40
@@ -472,9 +472,9 @@ def test_config_records_the_code_and_keeps_it_across_resumes(tmp_path, monkeypat
     )
     versions = iter([{"git_commit": "a"}, {"git_commit": "b"}, {"git_commit": "b"}])
     monkeypatch.setattr(run, "code_version", lambda: next(versions))
-    run._write_config(path, world, cfg, resume=False)
-    run._write_config(path, world, cfg, resume=True)
-    run._write_config(path, world, cfg, resume=True)
+    run.write_config(path, world, cfg.to_json(), resume=False)
+    run.write_config(path, world, cfg.to_json(), resume=True)
+    run.write_config(path, world, cfg.to_json(), resume=True)
     config = json.loads(path.read_text())
     assert config["code"] == {"git_commit": "a"}
     assert config["resumed_with"] == [{"git_commit": "b"}]
@@ -508,9 +508,9 @@ def test_short_training_improves_return(tmp_path):
 
 def test_metrics_counters_are_written_as_exact_integers():
     # "%.6g" would write 1550080 as 1.55008e+06, which int() cannot read back on --resume.
-    from mamps.maddpg.run import _cell
+    from mamps.run_folder import cell
 
-    assert _cell("env_steps", 1_550_080.0) == "1550080"
-    assert _cell("updates", 12_345_678.0) == "12345678"
-    assert _cell("wall_s", 1234.5678) == "1234.57"
-    assert _cell("eval_pr_goal", float("nan")) == ""
+    assert cell("env_steps", 1_550_080.0) == "1550080"
+    assert cell("updates", 12_345_678.0) == "12345678"
+    assert cell("wall_s", 1234.5678) == "1234.57"
+    assert cell("eval_pr_goal", float("nan")) == ""

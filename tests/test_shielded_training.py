@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import mamps
 from mamps.cars import CarState, CarWorld
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.train import init_state, make_iteration
@@ -288,16 +289,11 @@ def test_maddpg_shielded_on_the_command_line(tmp_path):
 
 def test_a_disturbed_world_is_evaluated_with_its_slips_and_only_it():
     from mamps.disturbances import random_slip
-    from mamps.maddpg.evaluation import eval_keys, evaluate_policy
 
     slipping = CarWorld(n_agents=2, n_obstacles=1, disturbance=0.05)
     exact = dataclasses.replace(slipping, disturbance=0.0)
 
-    def still(obs):
-        return jnp.zeros((2, 2))
-
-    keys = eval_keys(0, 2)
     with pytest.raises(ValueError, match="disturbance is 0.05: pass disturb="):
-        evaluate_policy(slipping, still, keys)  # its step would predict, not simulate
+        mamps.evaluate_episodes(slipping, "goal", None)  # its step would predict, not simulate
     with pytest.raises(ValueError, match="disturbance is 0.0: pass disturb="):
-        evaluate_policy(exact, still, keys, disturb=random_slip(slipping))
+        mamps.evaluate_episodes(exact, "goal", None, disturb=random_slip(slipping))

@@ -21,11 +21,12 @@ from pathlib import Path
 
 from summarise import EPISODES, EVAL_SEED
 
+from mamps.baselines import observation_policy
 from mamps.disturbances import DISTURBANCE_MODES, make_disturbance
-from mamps.evaluate import wilson_interval
+from mamps.evaluate import evaluate_episodes, wilson_interval
 from mamps.maddpg import checkpoint as ckpt
-from mamps.maddpg.evaluation import eval_keys, evaluate_policy
 from mamps.maddpg.policy import load_policy_file
+from mamps.run_folder import eval_keys
 from mamps.shield import Shield
 
 
@@ -59,16 +60,17 @@ def main() -> None:
         if args.disturbance is not None:
             world = dataclasses.replace(world, disturbance=args.disturbance)
         mode = args.disturbance_mode or header.train_config().disturbance_mode
-        policy = load_policy_file(path)
+        policy = observation_policy(world, load_policy_file(path))
         slips = make_disturbance(world, mode)
-        under = evaluate_policy(world, policy, keys, Shield(world, "mamps"), slips)
-        free = evaluate_policy(world, policy, keys, disturb=slips)
+        shield = Shield(world, "mamps")
+        under = evaluate_episodes(world, policy, shield, keys=keys, disturb=slips).metrics
+        free = evaluate_episodes(world, policy, None, keys=keys, disturb=slips).metrics
         agents = args.episodes * world.n_agents
-        low, high = wilson_interval(round(under.pr_goal * agents), agents)
+        low, high = wilson_interval(round(under["pr_goal"] * agents), agents)
         print(
-            f"| {path} | {header.env_steps:,} | {under.pr_goal:.3f} [{low:.3f}, {high:.3f}] "
-            f"| {under.pr_stuck:.3f} | {under.pr_safe:.3f} | {under.intervention_rate:.3f} "
-            f"| {free.pr_goal:.3f} / {free.pr_safe:.3f} |"
+            f"| {path} | {header.env_steps:,} | {under['pr_goal']:.3f} [{low:.3f}, {high:.3f}] "
+            f"| {under['pr_stuck']:.3f} | {under['pr_safe']:.3f} "
+            f"| {under['backup_fraction']:.3f} | {free['pr_goal']:.3f} / {free['pr_safe']:.3f} |"
         )
 
 

@@ -13,10 +13,12 @@ import json
 import time
 from pathlib import Path
 
+from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
-from mamps.maddpg.evaluation import eval_keys, evaluate_policy
+from mamps.evaluate import evaluate_episodes
 from mamps.maddpg.policy import load_policy, setting_name, shipped_policy_path, shipped_world
 from mamps.named import SETTINGS
+from mamps.run_folder import eval_keys
 from mamps.shield import Shield
 
 HERE = Path(__file__).parent
@@ -32,24 +34,24 @@ def main() -> None:
     for (n, m), shielded in [(s, False) for s in SETTINGS] + [(s, True) for s in SETTINGS]:
         name = setting_name(n, m) + ("_shielded" if shielded else "")
         world = shipped_world(n, m, shielded) if shielded else CarWorld(n_agents=n, n_obstacles=m)
-        policy = load_policy(n, m, shielded=shielded)
+        policy = observation_policy(world, load_policy(n, m, shielded=shielded))
         t0 = time.perf_counter()
-        res = evaluate_policy(world, policy, keys)
+        res = evaluate_episodes(world, policy, None, keys=keys).metrics
         row = {
-            "pr_goal": res.pr_goal,
-            "pr_safe": res.pr_safe,
-            "pr_stuck": res.pr_stuck,
-            "mean_return": res.mean_return,
+            "pr_goal": res["pr_goal"],
+            "pr_safe": res["pr_safe"],
+            "pr_stuck": res["pr_stuck"],
+            "mean_return": res["mean_return"],
             "episodes": EPISODES,
         }
         if shielded:
-            under = evaluate_policy(world, policy, keys, Shield(world, "mamps"))
+            under = evaluate_episodes(world, policy, Shield(world, "mamps"), keys=keys).metrics
             row.update(
                 backup=world.backup_name,
-                mamps_pr_goal=under.pr_goal,
-                mamps_pr_safe=under.pr_safe,
-                mamps_pr_stuck=under.pr_stuck,
-                mamps_intervention=under.intervention_rate,
+                mamps_pr_goal=under["pr_goal"],
+                mamps_pr_safe=under["pr_safe"],
+                mamps_pr_stuck=under["pr_stuck"],
+                mamps_intervention=under["backup_fraction"],
             )
         row["eval_seconds"] = time.perf_counter() - t0
         metrics = shipped_policy_path(n, m, shielded).parent / "metrics.csv"

@@ -214,18 +214,28 @@ def disturbance_fields(world: CarWorld, shield_world: CarWorld, mode: str) -> di
 
 
 def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
-    """The shield a MADDPG policy was trained under ("none", "mamps", ...); None if scripted."""
-    from mamps.maddpg.checkpoint import read_header
+    """The shield a trained policy was trained under ("none", "mamps", ...); None if scripted."""
     from mamps.maddpg.policy import shipped_policy_path
     from mamps.named import policy_file
+    from mamps.ppo.policy import shipped_local_path
 
     path = policy_file(policy_name)
     if path is None and policy_name in ("maddpg", "maddpg-shielded"):
         shielded = policy_name == "maddpg-shielded"
         path = shipped_policy_path(world.n_agents, world.n_obstacles, shielded)
+    if path is None and policy_name == "local":
+        path = shipped_local_path()
     if path is None:
         return None
-    return str(read_header(path)[0].train_config().shield)
+    return str(policy_header(path).train["shield"])
+
+
+def policy_header(path: Path) -> Any:
+    """The header of a MADDPG or PPO checkpoint (`mamps.maddpg.checkpoint.Header`)."""
+    from mamps.maddpg.checkpoint import read_header
+    from mamps.ppo.policy import is_ppo_file, read
+
+    return read(path)[0] if is_ppo_file(path) else read_header(path)[0]
 
 
 def _latency(world: CarWorld, policy: Any, shield: Any, run: Episode) -> tuple[float, float]:
@@ -405,6 +415,7 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
     from mamps.maddpg.checkpoint import read_header
     from mamps.maddpg.policy import shipped_policy_path, shipped_world
     from mamps.named import policy_file
+    from mamps.ppo.policy import is_ppo_file
 
     try:
         path = policy_file(cmd.policy)
@@ -424,14 +435,16 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
         if shielded:
             return build_world(shipped_world(n, m, shielded=True), **flags)
         return build_world(n_agents=n, n_obstacles=m, **flags)
-    world = read_header(path)[0].world_config()
-    _check_agreement(
-        path,
-        world,
-        n_agents=cmd.agents,
-        n_obstacles=cmd.obstacles,
-        arena_half_width=cmd.world.arena_half_width,
-    )
+    world = policy_header(path).world_config()
+    size = {
+        "n_agents": cmd.agents,
+        "n_obstacles": cmd.obstacles,
+        "arena_half_width": cmd.world.arena_half_width,
+    }
+    if is_ppo_file(path):  # a local policy runs in a world of any size
+        given = {k: v for k, v in size.items() if v is not None}
+        return build_world(dataclasses.replace(world, **given), **flags)
+    _check_agreement(path, world, **size)
     return build_world(world, **flags)
 
 

@@ -118,42 +118,42 @@ def _last_value(args: Sequence[str], flag: str) -> str | None:
 
 def train_command(cmd: TrainCommand) -> Path:
     """Run `mamps train`: build and check the world and the trainer, then train into --out."""
-    from mamps.maddpg.run import train
+    from mamps.run_folder import Limits
 
     fields: dict[str, Any] = {**cmd.world.world_fields(), **cmd.reward.world_fields()}
     fields["disturbance"] = cmd.disturbance
-    limits = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}
-    for flag, minutes in limits.items():
-        if minutes is not None and not minutes > 0:
-            raise ValueError(f"{flag} {minutes!r} is invalid: it must be > 0.")
-    if cmd.algorithm == "ppo":
-        return _train_ppo(cmd, fields)
-    world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
-    cfg = cmd.trainer.config()
-    state = train(
-        world,
-        cfg,
-        Path(cmd.out),
-        resume=cmd.resume,
-        force=cmd.force,
-        progress=cmd.progress,
-        max_seconds=None if cmd.max_minutes is None else 60 * cmd.max_minutes,
-        max_cpu_seconds=None if cmd.max_cpu_minutes is None else 60 * cmd.max_cpu_minutes,
+    minutes = {"--max-minutes": cmd.max_minutes, "--max-cpu-minutes": cmd.max_cpu_minutes}
+    for flag, value in minutes.items():
+        if value is not None and not value > 0:
+            raise ValueError(f"{flag} {value!r} is invalid: it must be > 0.")
+    limits = Limits(
+        seconds=None if cmd.max_minutes is None else 60 * cmd.max_minutes,
+        cpu_seconds=None if cmd.max_cpu_minutes is None else 60 * cmd.max_cpu_minutes,
     )
+    if cmd.algorithm == "ppo":
+        from mamps.ppo.run import train as train_ppo
+
+        world, ppo_cfg = _ppo_setup(cmd, fields)
+        state: Any = train_ppo(
+            world, ppo_cfg, Path(cmd.out), cmd.resume, cmd.force, cmd.progress, limits
+        )
+    else:
+        from mamps.maddpg.run import train
+
+        world = build_world(n_agents=cmd.agents, n_obstacles=cmd.obstacles, **fields)
+        cfg = cmd.trainer.config()
+        state = train(world, cfg, Path(cmd.out), cmd.resume, cmd.force, cmd.progress, limits)
     steps, updates = int(state.env_steps), int(state.updates)
     print(f"trained {steps} env steps, {updates} updates; wrote {cmd.out}")
     return Path(cmd.out)
 
 
-def _train_ppo(cmd: TrainCommand, fields: dict[str, Any]) -> Path:
-    """`mamps train --algorithm ppo`: the shared local actor (`mamps.ppo.run.train`)."""
+def _ppo_setup(cmd: TrainCommand, fields: dict[str, Any]) -> tuple[Any, Any]:
+    """The world and trainer config of `mamps train --algorithm ppo` (docs/local_policy.md)."""
     import json
 
     from mamps.ppo import PPOConfig
-    from mamps.ppo.run import train
 
-    if cmd.max_cpu_minutes is not None:
-        raise ValueError("--max-cpu-minutes applies to MADDPG; use --max-minutes with ppo.")
     values: dict[str, Any] = {}
     if cmd.ppo_config is not None:
         try:
@@ -182,16 +182,4 @@ def _train_ppo(cmd: TrainCommand, fields: dict[str, Any]) -> Path:
             "sensing_radius": "--sensing-radius",
         }
         raise ValueError(flag_message(str(err), local)) from None
-    state = train(
-        world,
-        cfg,
-        Path(cmd.out),
-        resume=cmd.resume,
-        force=cmd.force,
-        progress=cmd.progress,
-        max_seconds=None if cmd.max_minutes is None else 60 * cmd.max_minutes,
-    )
-    print(
-        f"trained {int(state.env_steps)} env steps, {int(state.updates)} updates; wrote {cmd.out}"
-    )
-    return Path(cmd.out)
+    return world, cfg

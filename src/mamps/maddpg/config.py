@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Literal, get_args
 
 from mamps.disturbances import DISTURBANCE_MODES, DisturbanceMode
+from mamps.fields import (
+    is_number,
+    nonnegative_numbers,
+    one_of,
+    positive_numbers,
+    require,
+    whole_numbers,
+)
 
 PresetName = Literal["default", "paper"]
 PRESETS: tuple[str, ...] = get_args(PresetName)
@@ -85,45 +92,29 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
-        positive_ints = (
-            "hidden_width",
-            "hidden_layers",
-            "batch_size",
-            "buffer_size",
-            "n_envs",
-            "rollout_steps",
-            "updates_per_iter",
-            "total_steps",
-            "eval_every",
-            "eval_episodes",
-            "checkpoint_every",
+        whole_numbers(
+            self,
+            (
+                "hidden_width",
+                "hidden_layers",
+                "batch_size",
+                "buffer_size",
+                "n_envs",
+                "rollout_steps",
+                "updates_per_iter",
+                "total_steps",
+                "eval_every",
+                "eval_episodes",
+                "checkpoint_every",
+            ),
         )
-        for name in positive_ints:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
-        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps={self.warmup_steps!r} must be an integer >= 0.")
-        if self.preset not in PRESETS:
-            raise ValueError(
-                f"preset={self.preset!r} is invalid: choose one of {', '.join(PRESETS)}."
-            )
-        for name in ("actor_lr", "critic_lr", "reward_scale"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}={value!r} is invalid: it must be a finite number > 0.")
-        if self.shield not in TRAIN_SHIELDS:
-            raise ValueError(
-                f"shield={self.shield!r} is invalid: choose one of {', '.join(TRAIN_SHIELDS)}."
-            )
-        if self.learn_from not in LEARN_FROM:
-            raise ValueError(
-                f"learn_from={self.learn_from!r} is invalid: choose one of {', '.join(LEARN_FROM)}."
-            )
-        if not (math.isfinite(self.intervention_weight) and self.intervention_weight >= 0):
-            raise ValueError(
-                f"intervention_weight={self.intervention_weight!r} must be a finite number >= 0."
-            )
+        whole_numbers(self, ("warmup_steps",), low=0)
+        positive_numbers(self, ("actor_lr", "critic_lr", "reward_scale"))
+        nonnegative_numbers(self, ("intervention_weight", "noise_std"))
+        one_of(self, "preset", PRESETS)
+        one_of(self, "shield", TRAIN_SHIELDS)
+        one_of(self, "learn_from", LEARN_FROM)
+        one_of(self, "disturbance_mode", DISTURBANCE_MODES)
         if self.shield == "none" and (
             self.learn_from != "executed" or self.intervention_weight != 0
         ):
@@ -131,17 +122,8 @@ class TrainConfig:
                 "learn_from and intervention_weight only apply when training under a shield; "
                 "pass shield='naive' or 'mamps' (--shield), or leave them at their defaults."
             )
-        if self.disturbance_mode not in DISTURBANCE_MODES:
-            raise ValueError(
-                f"disturbance_mode={self.disturbance_mode!r} is invalid: choose one of "
-                f"{', '.join(DISTURBANCE_MODES)}."
-            )
-        if not 0 <= self.noise_std < math.inf:
-            raise ValueError(f"noise_std={self.noise_std!r} must be a finite number >= 0.")
-        if not 0 <= self.gamma < 1:
-            raise ValueError(f"gamma={self.gamma!r} is invalid: it must be in [0, 1).")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"tau={self.tau!r} is invalid: it must be in (0, 1].")
+        require(is_number(self.gamma) and 0 <= self.gamma < 1, "gamma", self.gamma, "in [0, 1)")
+        require(is_number(self.tau) and 0 < self.tau <= 1, "tau", self.tau, "in (0, 1]")
         if self.batch_size > self.buffer_size:
             raise ValueError(
                 f"batch_size={self.batch_size} exceeds buffer_size="
@@ -179,8 +161,8 @@ def preset(name: str, n_agents: int, **overrides: Any) -> TrainConfig:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}.")
-    if not isinstance(n_agents, int) or n_agents < 1:
-        raise ValueError(f"n_agents={n_agents!r} is invalid: it must be an integer >= 1.")
+    ok = isinstance(n_agents, int) and not isinstance(n_agents, bool) and n_agents >= 1
+    require(ok, "n_agents", n_agents, "an integer >= 1")
     if name == "paper":
         values: dict[str, Any] = dict(
             preset="paper",

@@ -27,21 +27,6 @@ def policy_from_actors(actors: eqx.nn.MLP, world: CarWorld) -> Actor:
     return functools.partial(act, actors, world)
 
 
-def save_policy(path: Path, actors: eqx.nn.MLP, header: ckpt.Header) -> Path:
-    """Write the actors alone as a `policy` checkpoint."""
-    return ckpt.save(
-        path,
-        actors,
-        ckpt.Header(
-            kind="policy",
-            world=header.world,
-            train=header.train,
-            env_steps=header.env_steps,
-            updates=header.updates,
-        ),
-    )
-
-
 def load_policy_file(path: Path, world: CarWorld | None = None) -> Actor:
     """The policy in a `policy` or `train` checkpoint; if `world` is given it must match."""
     header, data = ckpt.read_header(Path(path))

@@ -6,6 +6,15 @@ import dataclasses
 import math
 from typing import Any, Literal, get_args
 
+from mamps.fields import (
+    is_number,
+    nonnegative_numbers,
+    one_of,
+    positive_numbers,
+    require,
+    whole_numbers,
+)
+
 PPOShield = Literal["none", "naive", "mamps"]
 PPO_SHIELDS: tuple[str, ...] = get_args(PPOShield)
 """Shields a run can collect under ("none": the proposals are executed as they are)."""
@@ -74,45 +83,33 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
-        for name in (
-            "n_envs",
-            "rollout_steps",
-            "epochs",
-            "minibatches",
-            "hidden_width",
-            "total_steps",
-            "eval_every",
-            "eval_episodes",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ValueError(f"seed={self.seed!r} is invalid: it must be an integer.")
-        for name in ("lr", "max_grad_norm", "clip_eps", "reward_scale", "checkpoint_minutes"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}={value!r} is invalid: it must be a finite number > 0.")
-        for name in (
-            "vf_coef",
-            "ent_coef",
-            "intervention_weight",
-            "progress_weight",
-            "reach_bonus",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}={value!r} is invalid: it must be a finite number >= 0.")
+        whole_numbers(
+            self,
+            (
+                "n_envs",
+                "rollout_steps",
+                "epochs",
+                "minibatches",
+                "hidden_width",
+                "total_steps",
+                "eval_every",
+                "eval_episodes",
+            ),
+        )
+        seed_ok = isinstance(self.seed, int) and not isinstance(self.seed, bool)
+        require(seed_ok, "seed", self.seed, "an integer")
+        positive_numbers(
+            self, ("lr", "max_grad_norm", "clip_eps", "reward_scale", "checkpoint_minutes")
+        )
+        nonnegative_numbers(
+            self, ("vf_coef", "ent_coef", "intervention_weight", "progress_weight", "reach_bonus")
+        )
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and 0 <= value <= 1):
-                raise ValueError(f"{name}={value!r} is invalid: it must be in [0, 1].")
-        if not (isinstance(self.log_std_init, int | float) and math.isfinite(self.log_std_init)):
-            raise ValueError(f"log_std_init={self.log_std_init!r} must be a finite number.")
-        if self.shield not in PPO_SHIELDS:
-            raise ValueError(
-                f"shield={self.shield!r} is invalid: choose one of {', '.join(PPO_SHIELDS)}."
-            )
+            require(is_number(value) and 0 <= value <= 1, name, value, "in [0, 1]")
+        finite = is_number(self.log_std_init) and math.isfinite(self.log_std_init)
+        require(finite, "log_std_init", self.log_std_init, "a finite number")
+        one_of(self, "shield", PPO_SHIELDS)
 
     @property
     def steps_per_iter(self) -> int:

@@ -75,11 +75,6 @@ def load_net(path: Path) -> tuple[ActorCritic, CarWorld]:
     return ckpt.load(path, state_like, header, data).net, world
 
 
-def save_net(path: Path, net: ActorCritic, header: ckpt.Header) -> Path:
-    """Write the actor-critic alone as a `policy` checkpoint."""
-    return ckpt.save(path, net, dataclasses.replace(header, kind="policy"), fmt=FORMAT)
-
-
 def local_actor(net: ActorCritic) -> Actor:
     """The deterministic shared actor: local observations (N, D) -> actions (N, 2), any N."""
     return eqx.Partial(ActorCritic.act, net)
