@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import pytest
 
 import mamps
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
 from mamps.cli import main, parse
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.command import TrainCommand
 from mamps.maddpg.config import TrainConfig, preset
 from mamps.maddpg.networks import init_actors
@@ -285,6 +285,9 @@ def test_a_checkpoint_keeps_its_world_but_its_safety_flags(capsys, tmp_path, pol
 
 @pytest.mark.slow
 def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsys):
+    from mamps.maddpg.run import make_evaluator
+    from mamps.maddpg.train import training_disturbance, training_shield
+
     out = tmp_path / "run"
     args = ["train", "--agents", "2", "--obstacles", "1", "--arena-half-width", "1.2"]
     args += [
@@ -297,19 +300,33 @@ def test_train_flags_are_recorded_in_the_run_and_its_checkpoints(tmp_path, capsy
         "--no-progress",
         *TINY_TRAINER,
     ]
-    main([*args, "--backup", "brake", "--steps", "16"])
-    world = dataclasses.replace(TINY_WORLD, safety="sampled", backup_policy="brake")
+    main([*args, "--backup", "brake", "--episode-steps", "6", "--steps", "16"])  # 8 per world
+    world = dataclasses.replace(
+        TINY_WORLD, safety="sampled", backup_policy="brake", episode_steps=6
+    )
     config = json.loads((out / "config.json").read_text())
     assert config["world"] == dataclasses.asdict(world)
     assert config["train"]["hidden_width"] == 8 and config["train"]["total_steps"] == 16
     for name in ("checkpoint.eqx", "policy.eqx", "best_policy.eqx"):
         header, _ = ckpt.read_header(out / name)
         assert header.world_config() == world and header.train == config["train"]
-    # A resumed run continues in the same world: the backup and the margin included.
-    message = refused(capsys, [*args, "--steps", "32", "--resume"])
+    with (out / "metrics.csv").open() as f:
+        (metrics,) = csv.DictReader(f)
+    assert metrics["train_return"] != ""  # each world finished a 6-step episode
+    # the held-out evaluation's episodes are as long (the run's program, compiled once)
+    cfg = ckpt.read_header(out / "policy.eqx")[0].train_config()
+    actors = init_actors(jax.random.PRNGKey(1), world, cfg)
+    evaluate = make_evaluator(world, training_shield(world, cfg), training_disturbance(world, cfg))
+    evaluation = evaluate(actors, jax.random.split(jax.random.key(0), 2))
+    assert {r["steps"] for r in evaluation.rows} == {6}
+    # A resumed run continues in the same world: the backup, the margin and the length.
+    same = ["--backup", "brake", "--episode-steps", "6"]
+    message = refused(capsys, [*args, "--episode-steps", "6", "--steps", "32", "--resume"])
     assert "world.backup_policy: file has 'brake', expected 'auto'" in message
-    message = refused(capsys, [*args, "--backup", "brake", "--margin", "0.04", "--resume"])
+    message = refused(capsys, [*args, *same, "--margin", "0.04", "--resume"])
     assert "world.margin: file has 0.03, expected 0.04" in message
+    message = refused(capsys, [*args, "--backup", "brake", "--steps", "32", "--resume"])
+    assert "world.episode_steps: file has 6, expected 300" in message
 
 
 @pytest.mark.slow

@@ -1,7 +1,8 @@
 """`--episode-steps`: the one episode length of `mamps evaluate` and `mamps train`.
 
 The flag sets the world's `episode_steps`, which the episodes run, every evaluation row and
-output file records, and every training run and checkpoint keeps; a resumed run refuses
+output file records, and every training run and checkpoint keeps (a training run's:
+tests/test_cli.py, in the run that checks every recorded flag); a resumed run refuses
 another length, and a checkpoint without the field counts as the world's default (300).
 """
 
@@ -17,10 +18,10 @@ import jax
 import numpy as np
 import pytest
 
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
 from mamps.cli import main
 from mamps.experiments import EvaluateCommand, _evaluation_world
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.networks import init_actors
 from mamps.maddpg.policy import load_policy_file
@@ -121,31 +122,3 @@ def test_evaluate_runs_and_records_the_length_in_every_output(tmp_path):
     with np.load(out["npz"]) as run:
         assert int(run["episode_steps"]) == 25
         assert run["positions"].shape == (2, 26, 2, 2)  # the start, then 25 steps
-
-
-@pytest.mark.slow
-def test_train_collects_evaluates_and_checkpoints_with_the_length(tmp_path, capsys):
-    from mamps.maddpg.run import make_evaluator
-    from mamps.maddpg.train import training_disturbance, training_shield
-
-    run = tmp_path / "run"
-    args = ["train", "--agents", "2", "--obstacles", "1", "--out", str(run), *TRAINER]
-    main([*args, "--episode-steps", "6", "--steps", "16"])  # 8 steps per world
-    world = CarWorld(n_agents=2, n_obstacles=1, episode_steps=6)
-    assert json.loads((run / "config.json").read_text())["world"] == dataclasses.asdict(world)
-    for name in ("checkpoint.eqx", "policy.eqx", "best_policy.eqx"):
-        assert ckpt.read_header(run / name)[0].world_config() == world
-    with (run / "metrics.csv").open() as f:
-        (metrics,) = csv.DictReader(f)
-    assert metrics["train_return"] != ""  # each world finished a 6-step episode
-    # the held-out evaluation's episodes are as long (the run's program, compiled once)
-    cfg = ckpt.read_header(run / "policy.eqx")[0].train_config()
-    actors = init_actors(jax.random.PRNGKey(1), world, cfg)
-    evaluate = make_evaluator(world, training_shield(world, cfg), training_disturbance(world, cfg))
-    evaluation = evaluate(actors, jax.random.split(jax.random.key(0), 2))
-    assert {r["steps"] for r in evaluation.rows} == {6}
-    # a resumed run keeps its length
-    message = refused(capsys, [*args, "--episode-steps", "7", "--steps", "32", "--resume"])
-    assert "world.episode_steps: file has 6, expected 7" in message
-    message = refused(capsys, [*args, "--steps", "32", "--resume"])
-    assert "world.episode_steps: file has 6, expected 300" in message

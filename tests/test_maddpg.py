@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import mamps
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
 from mamps.cli import main
 from mamps.maddpg import buffer as rb
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.buffer import Transitions
 from mamps.maddpg.config import TrainConfig, preset
 from mamps.maddpg.losses import actor_loss, critic_loss, critic_targets, soft_update
@@ -384,7 +384,11 @@ def _refused(capsys, args: list[str]) -> str:
     return err
 
 
-TRAIN_1A0O = ["train", "--agents", "1", "--obstacles", "0", "--no-progress", "--eval-episodes", "2"]
+TRAIN_1A0O = [
+    *("train", "--agents", "1", "--obstacles", "0", "--no-progress", "--eval-episodes", "2"),
+    *("--hidden-width", "8", "--hidden-layers", "1", "--batch-size", "4", "--buffer-size", "64"),
+    *("--n-envs", "2", "--rollout-steps", "4", "--updates-per-iter", "2", "--warmup-steps", "0"),
+]
 WEIGHTS = ["--collision-weight", "5", "--bonus-radius", "0.1"]
 """The two CLI training tests train the same world with the same trainer (one xdist group):
 its programs compile once."""

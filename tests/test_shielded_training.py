@@ -229,8 +229,8 @@ def test_a_shielded_run_records_its_shield_and_evaluates_under_it(shielded_run, 
     import csv
     import json
 
+    from mamps import checkpoint as ckpt
     from mamps.cli import main
-    from mamps.maddpg import checkpoint as ckpt
 
     out, world, cfg = shielded_run
     header, _ = ckpt.read_header(out / "policy.eqx")
@@ -258,7 +258,7 @@ SETTINGS = ((3, 3), (3, 4), (4, 3), (4, 4))
 )
 def test_shipped_shield_trained_policies_load_and_record_their_training(n, m):
     import mamps
-    from mamps.maddpg import checkpoint as ckpt
+    from mamps import checkpoint as ckpt
     from mamps.maddpg.policy import shipped_policy_path, shipped_world
 
     header, _ = ckpt.read_header(shipped_policy_path(n, m, shielded=True))

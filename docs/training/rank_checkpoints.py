@@ -21,10 +21,10 @@ from pathlib import Path
 
 from summarise import EPISODES, EVAL_SEED
 
+from mamps import checkpoint as ckpt
 from mamps.baselines import observation_policy
 from mamps.disturbances import DISTURBANCE_MODES, make_disturbance
 from mamps.evaluate import evaluate_episodes, wilson_interval
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.policy import load_policy_file
 from mamps.run_folder import eval_keys
 from mamps.shield import Shield

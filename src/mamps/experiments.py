@@ -231,8 +231,8 @@ def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
 
 
 def policy_header(path: Path) -> Any:
-    """The header of a MADDPG or PPO checkpoint (`mamps.maddpg.checkpoint.Header`)."""
-    from mamps.maddpg.checkpoint import read_header
+    """The header of a MADDPG or PPO checkpoint (`mamps.checkpoint.Header`)."""
+    from mamps.checkpoint import read_header
     from mamps.ppo.policy import is_ppo_file, read
 
     return read(path)[0] if is_ppo_file(path) else read_header(path)[0]
@@ -412,7 +412,7 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
     The flags a policy reads (the setting, the arena) must agree with its checkpoint; the
     others (backup, safety check, margin, episode length) apply to any policy.
     """
-    from mamps.maddpg.checkpoint import read_header
+    from mamps.checkpoint import read_header
     from mamps.maddpg.policy import shipped_policy_path, shipped_world
     from mamps.named import policy_file
     from mamps.ppo.policy import is_ppo_file

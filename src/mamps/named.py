@@ -65,7 +65,7 @@ def make_policy(name: str, world: CarWorld) -> Policy:
     backup). `local` (and a PPO checkpoint or run) runs in a world of any size: it observes
     `world` with its own local observation options (`mamps.ppo.policy.observing_world`).
     """
-    from mamps.maddpg import checkpoint as ckpt
+    from mamps import checkpoint as ckpt
     from mamps.maddpg import load_policy, load_policy_file
     from mamps.maddpg.policy import shipped_policy_path
     from mamps.ppo.policy import is_ppo_file, local_policy_file, shipped_local_path

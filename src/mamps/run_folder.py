@@ -30,8 +30,8 @@ import equinox as eqx
 import jax
 from jax import Array
 
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
-from mamps.maddpg import checkpoint as ckpt
 from mamps.outputs import output_folder
 
 CHECKPOINT, POLICY, BEST, CONFIG, METRICS, CURVE = (
@@ -73,7 +73,7 @@ class Trainer(Generic[S]):
     """The trainer's frozen config: `total_steps`, `eval_every`, `eval_episodes`, `seed`,
     `shield` and `to_json()` (saved in config.json and every checkpoint)."""
     fmt: str
-    """The checkpoint format name (`mamps.maddpg.checkpoint.read_header(fmt=...)`)."""
+    """The checkpoint format name (`mamps.checkpoint.read_header(fmt=...)`)."""
     config_class: Callable[..., Any]
     """The config's class: `config_class(**header.train)` is a checkpoint's config."""
     init: Callable[[], S]

@@ -9,9 +9,9 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
 from mamps.episode import Actor
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.networks import act, init_actors
 
 POLICY_FILE = "policy.eqx"

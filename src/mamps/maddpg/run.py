@@ -15,11 +15,11 @@ from typing import Any
 import equinox as eqx
 from jax import Array
 
+from mamps import checkpoint as ckpt
 from mamps.baselines import observation_policy
 from mamps.cars import CarWorld
 from mamps.disturbances import Disturb
 from mamps.evaluate import Evaluation, evaluate_episodes
-from mamps.maddpg import checkpoint as ckpt
 from mamps.maddpg.config import TrainConfig
 from mamps.maddpg.networks import act
 from mamps.maddpg.train import (

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import equinox as eqx
 
+from mamps import checkpoint as ckpt
 from mamps.cars import CarWorld
 from mamps.episode import Actor, Policy
-from mamps.maddpg import checkpoint as ckpt
 from mamps.ppo.config import PPOConfig
 from mamps.ppo.networks import ActorCritic
 
 FORMAT = "mamps-ppo"
-"""The checkpoint format name of PPO runs (`mamps.maddpg.checkpoint` with this name)."""
+"""The checkpoint format name of PPO runs (`mamps.checkpoint` with this name)."""
 POLICY_FILE = "policy.eqx"
 SHIPPED = "local"
 """Folder of the shipped local policy under `mamps/policies/`."""

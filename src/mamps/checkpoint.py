@@ -20,7 +20,6 @@ from typing import Any, TypeVar
 import equinox as eqx
 
 from mamps.cars import CarWorld
-from mamps.maddpg.config import TrainConfig
 
 FORMAT = "mamps-maddpg"
 VERSION = 1
@@ -47,8 +46,10 @@ class Header:
         """The CarWorld of this checkpoint."""
         return CarWorld(**self.world)
 
-    def train_config(self) -> TrainConfig:
-        """The TrainConfig of this checkpoint."""
+    def train_config(self) -> Any:
+        """The MADDPG `TrainConfig` of this checkpoint (of format `FORMAT`)."""
+        from mamps.maddpg.config import TrainConfig
+
         return TrainConfig(**self.train)
 
 
@@ -80,12 +81,17 @@ def save(path: Path, tree: Any, header: Header, fmt: str = FORMAT) -> Path:
 
 
 def read_header(
-    path: Path, fmt: str = FORMAT, train_class: Callable[..., Any] = TrainConfig
+    path: Path, fmt: str = FORMAT, train_class: Callable[..., Any] | None = None
 ) -> tuple[Header, bytes]:
     """The header and the verified payload of a checkpoint file of format `fmt`.
 
-    `train_class(**header.train)` validates the trainer config (MADDPG's `TrainConfig`).
+    `train_class(**header.train)` validates the trainer config (default: MADDPG's
+    `TrainConfig`, the config of `FORMAT`).
     """
+    if train_class is None:
+        from mamps.maddpg.config import TrainConfig
+
+        train_class = TrainConfig
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist.")
