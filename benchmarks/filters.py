@@ -4,6 +4,9 @@ Each method decides the goal policy's proposals on mid-episode states of unshiel
 episodes (steps 30-70, the states `mamps.evaluate.decision_latency` times: jitted, batch 1)
 at the 4A4O density (N cars, N obstacles, arena half-width sqrt(N)/2; MAMPS with the planned
 backup at N = 256 and the swerve at N = 4). Ratios are against MAMPS at the same N.
+`orca (fresh)` is ORCA building a fresh RVO2 simulator at every decision (`OrcaFilter(world,
+keep=False)`), the reference for `orca`, which keeps one simulator per obstacle layout (the
+warm-up's decisions build them) and gives the same velocities.
 
     .venv/bin/python benchmarks/filters.py [--sizes 4,256] [--samples 100]
 """
@@ -22,7 +25,7 @@ from mamps.cars import CarState, CarWorld
 from mamps.compare import large_world
 from mamps.episode import episode_keys, run_episodes
 from mamps.evaluate import decision_latency
-from mamps.filters import make_filter
+from mamps.filters import OrcaFilter, make_filter
 
 
 def mid_episode_states(world: CarWorld, count: int) -> tuple[CarState, jax.Array]:
@@ -55,9 +58,11 @@ def main() -> None:
         world = CarWorld(n_agents=4, n_obstacles=4) if n == 4 else large_world(n)
         states, proposed = mid_episode_states(world, args.samples)
         methods = ["mamps", "cbf", "cbf-dec", "orca"] if n <= 16 else ["mamps", "cbf-dec", "orca"]
+        filters = {m: make_filter(world, m) for m in methods}
+        filters["orca (fresh)"] = OrcaFilter(world, keep=False)
         base = None
-        for method in methods:
-            median, p99 = decision_latency(make_filter(world, method), states, proposed)
+        for method, filt in filters.items():
+            median, p99 = decision_latency(filt, states, proposed)
             base = median if base is None else base
             ratio = median / base
             print(f"| {n} | {method} | {median:.0f} | {p99:.0f} | {ratio:.2f} |", flush=True)

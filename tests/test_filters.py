@@ -180,6 +180,34 @@ def test_orca_velocities_are_rvo2s_for_a_hand_built_scene():
     np.testing.assert_allclose(same, proposed, atol=1e-4)  # ORCA's "no change" keeps it
 
 
+def test_kept_rvo2_simulators_give_a_fresh_simulators_velocities():
+    world = CarWorld(n_agents=6, n_obstacles=4)
+    params = orca_module.parameters(world)
+    kept = orca_module.KeptSimulators(params)
+    starts = [world.reset(jax.random.key(k)) for k in range(2)]
+    obstacles = [np.asarray(s.obstacles) for s in starts]
+    positions = [np.asarray(s.positions, float) for s in starts]
+    velocities = [np.zeros((6, 2)) for _ in starts]
+    rng = np.random.default_rng(0)
+    changed = 0
+    for _ in range(25):
+        for k in range(2):  # two episodes interleaved, as in a batch of episodes
+            preferred = velocities[k] + rng.uniform(-0.5, 0.5, (6, 2))
+            args = (positions[k], velocities[k], preferred, obstacles[k])
+            fresh = orca_module.orca_velocities(params, *args)
+            np.testing.assert_array_equal(kept(*args), fresh)
+            changed += not np.allclose(fresh, preferred, atol=1e-3)
+            velocities[k] = fresh.astype(float)
+            positions[k] = positions[k] + 4 * world.dt * velocities[k]
+    assert len(kept) == 2 and changed > 5  # one simulator per layout; ORCA acted
+    # beyond its budget of agents and obstacle vertices the least recently used one goes
+    small = orca_module.KeptSimulators(params, objects=6 + 4 * params.sides)
+    for k in (0, 1, 0):
+        args = (positions[k], velocities[k], velocities[k], obstacles[k])
+        np.testing.assert_array_equal(small(*args), orca_module.orca_velocities(params, *args))
+    assert len(small) == 1
+
+
 @pytest.mark.parametrize("method", ["cbf", "cbf-dec", "orca"])
 def test_bad_input_is_refused_or_handled_like_the_shields(method):
     filt = make_filter(WORLD, method)

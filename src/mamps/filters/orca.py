@@ -3,7 +3,7 @@
 ORCA: van den Berg, Guy, Lin and Manocha, "Reciprocal n-body collision avoidance", ISRR
 2009; RVO2 is its authors' library, here through its Python bindings, the `pyrvo` package.
 
-Each decision builds an RVO2 simulator of the current scene and runs its one ORCA step:
+Each decision runs one ORCA step of an RVO2 simulator of the current scene:
 
 - each car is an agent, a disc of radius robot_radius + margin / 2 (two cars then keep the
   world's car clearance 2 r + m apart), at its position, with its current velocity
@@ -23,13 +23,19 @@ Each decision builds an RVO2 simulator of the current scene and runs its one ORC
 
 The RVO2 call runs on the host through `jax.pure_callback` (vmap_method "expand_dims": a
 batch of episodes is one call, which loops over it), so the filter sits inside the jitted
-episode program like the others. RVO2 reports no infeasibility (it falls back to the
+episode program like the others. Each compiled program keeps one simulator per obstacle
+layout (`KeptSimulators`): an episode's later decisions only place its agents, and give the
+velocities a fresh simulator of the scene gives. RVO2 reports no infeasibility (it falls back to the
 velocity that least violates the constraints), so `certified` is always False.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
@@ -51,6 +57,8 @@ NEIGHBOUR_DISTANCE = 3.0
 """Other cars and obstacles within this distance (m) of a car's centre are considered."""
 MAX_NEIGHBOURS = 10
 """At most this many nearest other cars are considered."""
+KEPT_OBJECTS = 2**20
+"""Agents and obstacle vertices of the simulators a compiled program keeps, in all."""
 
 
 class OrcaParameters(eqx.Module):
@@ -94,14 +102,8 @@ def obstacle_polygon(centre: np.ndarray, radius: float, sides: int) -> list[tupl
     ]
 
 
-def orca_velocities(
-    params: OrcaParameters,
-    positions: np.ndarray,
-    velocities: np.ndarray,
-    preferred: np.ndarray,
-    obstacles: np.ndarray,
-) -> np.ndarray:
-    """(N, 2) float32: RVO2's ORCA velocities for one scene (NumPy, on the host)."""
+def new_simulator(params: OrcaParameters, obstacles: np.ndarray, agents: int) -> Any:
+    """An RVO2 simulator with `obstacles` (M, 2) processed and `agents` agents (at the origin)."""
     import pyrvo
 
     sim = pyrvo.RVOSimulator(
@@ -117,28 +119,94 @@ def orca_velocities(
         sim.add_obstacle(obstacle_polygon(centre, params.obstacle_radius, params.sides))
     if len(obstacles):
         sim.process_obstacles()
-    for p, v, w in zip(
-        np.asarray(positions, np.float64),
-        np.asarray(velocities, np.float64),
-        np.asarray(preferred, np.float64),
-        strict=True,
-    ):
-        i = sim.add_agent((float(p[0]), float(p[1])))
-        sim.set_agent_velocity(i, (float(v[0]), float(v[1])))
-        sim.set_agent_pref_velocity(i, (float(w[0]), float(w[1])))
+    for _ in range(agents):
+        sim.add_agent((0.0, 0.0))
+    return sim
+
+
+def decide(
+    sim: Any, positions: np.ndarray, velocities: np.ndarray, preferred: np.ndarray
+) -> np.ndarray:
+    """(N, 2) float32: the ORCA step of `sim`'s N agents placed at this scene (NumPy, host).
+
+    Sets every agent's position, velocity and preferred velocity, so the result does not
+    depend on what the simulator decided before: RVO2 recomputes each agent's neighbours and
+    ORCA lines at every step, and keeps only the obstacles it processed.
+    """
+    n = len(positions)
+    rows = np.concatenate(
+        [np.asarray(a, np.float64).reshape(n, 2) for a in (positions, velocities, preferred)], 1
+    ).tolist()
+    for i, (px, py, vx, vy, wx, wy) in enumerate(rows):
+        sim.set_agent_position(i, (px, py))
+        sim.set_agent_velocity(i, (vx, vy))
+        sim.set_agent_pref_velocity(i, (wx, wy))
     sim.do_step()
-    out = [sim.get_agent_velocity(i).to_tuple() for i in range(len(positions))]
-    return np.asarray(out, np.float32).reshape(len(positions), 2)
+    out = [sim.get_agent_velocity(i).to_tuple() for i in range(n)]
+    return np.asarray(out, np.float32).reshape(n, 2)
 
 
-def _batched(params: OrcaParameters, *arrays: np.ndarray) -> np.ndarray:
-    """`orca_velocities` over the leading axes the arrays share (broadcast)."""
+def orca_velocities(
+    params: OrcaParameters,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    preferred: np.ndarray,
+    obstacles: np.ndarray,
+) -> np.ndarray:
+    """(N, 2) float32: RVO2's ORCA velocities for one scene, from a fresh simulator."""
+    sim = new_simulator(params, obstacles, len(positions))
+    return decide(sim, positions, velocities, preferred)
+
+
+class KeptSimulators:
+    """RVO2 simulators kept across decisions, one per obstacle layout: `kept(scene...)`.
+
+    An episode's obstacles do not move, so its decisions after the first reuse the simulator
+    whose obstacles RVO2 has processed (building the obstacle tree is most of a fresh
+    simulator's cost: about 0.35 s for 256 obstacles) and only place the agents (`decide`).
+    The velocities are those of a fresh simulator of the same scene. The least recently used
+    simulators go beyond `objects` agents and obstacle vertices in all (one is always kept).
+    """
+
+    def __init__(self, params: OrcaParameters, objects: int = KEPT_OBJECTS) -> None:
+        self.params = params
+        self.objects = objects
+        self._sims: OrderedDict[tuple[int, bytes], Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._sims)
+
+    def __call__(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        preferred: np.ndarray,
+        obstacles: np.ndarray,
+    ) -> np.ndarray:
+        """(N, 2) float32: the ORCA velocities of one scene (as `orca_velocities`)."""
+        obstacles = np.ascontiguousarray(obstacles, np.float64)
+        n = len(positions)
+        key = (n, obstacles.tobytes())
+        with self._lock:
+            sim = self._sims.pop(key, None)
+            if sim is None:
+                sim = new_simulator(self.params, obstacles, n)
+                size = n + len(obstacles) * self.params.sides
+                while self._sims and (len(self._sims) + 1) * size > self.objects:
+                    self._sims.popitem(last=False)
+            self._sims[key] = sim
+            return decide(sim, positions, velocities, preferred)
+
+
+def _batched(scenes: Callable[..., np.ndarray], *arrays: np.ndarray) -> np.ndarray:
+    """The scenes' ORCA velocities over the leading axes the arrays share (broadcast)."""
     cores = [a.shape[-2:] for a in arrays]
     batch = np.broadcast_shapes(*(a.shape[:-2] for a in arrays))
     flat = [
         np.broadcast_to(a, batch + c).reshape(-1, *c) for a, c in zip(arrays, cores, strict=True)
     ]
-    out = np.stack([orca_velocities(params, *scene) for scene in zip(*flat, strict=True)])
+    out = np.stack([scenes(*scene) for scene in zip(*flat, strict=True)])
     return out.reshape(*batch, arrays[0].shape[-2], 2)
 
 
@@ -164,15 +232,20 @@ class OrcaFilter(eqx.Module):
 
     Attributes:
         world: The car world whose cars it filters (static).
+        keep: Keep one simulator per obstacle layout across decisions (`KeptSimulators`);
+            False builds a fresh simulator at every decision (the same velocities, slower:
+            the reference the benchmark times).
     """
 
     world: CarWorld = eqx.field(static=True)
+    keep: bool = eqx.field(static=True)
 
-    def __init__(self, world: CarWorld) -> None:
+    def __init__(self, world: CarWorld, keep: bool = True) -> None:
         if not isinstance(world, CarWorld):
             raise ValueError(f"world={world!r}: the ORCA filter needs a mamps CarWorld.")
         _require_pyrvo()
         self.world = world
+        self.keep = bool(keep)
 
     def velocities(self, state: CarState, proposed: Array) -> tuple[Array, Array]:
         """(preferred, ORCA) velocities (N, 2) for `proposed` at `state`."""
@@ -184,10 +257,12 @@ class OrcaFilter(eqx.Module):
             [jnp.cos(state.headings), jnp.sin(state.headings)], -1
         )
         params = parameters(self.world)
+        # one set of kept simulators per compiled program
+        scenes = KeptSimulators(params) if self.keep else functools.partial(orca_velocities, params)
         shape = jax.ShapeDtypeStruct((self.world.n_agents, 2), jnp.float32)
 
         def host(*arrays: Any) -> np.ndarray:
-            return _batched(params, *(np.asarray(a) for a in arrays))
+            return _batched(scenes, *(np.asarray(a) for a in arrays))
 
         orca = jax.pure_callback(
             host,
