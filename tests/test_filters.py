@@ -52,19 +52,19 @@ def random_actions(world: CarWorld, count: int, seed: int = 2) -> jax.Array:
 
 @pytest.fixture(scope="module", params=["cbf", "cbf-dec"])
 def solved(request):
-    """(filter, states, proposals, solutions, actions, infos) of one batch, compiled once."""
+    """(filter, states, proposals, solutions, actions, infos, QPs) of one batch, compiled once."""
     filt = make_filter(WORLD, request.param)
     states, proposed = random_states(WORLD, BATCH), random_actions(WORLD, BATCH)
 
     def both(s: CarState, p: jax.Array):
-        return filt.solution(s, p), filt(s, p)
+        return filt.solution(s, p), filt(s, p), filt.qps(s, p)
 
-    sol, (actions, info) = jax.jit(jax.vmap(both))(states, proposed)
-    return filt, states, proposed, jax.device_get(sol), actions, info
+    sol, (actions, info), qps = jax.jit(jax.vmap(both))(states, proposed)
+    return filt, states, proposed, jax.device_get(sol), actions, info, jax.device_get(qps)
 
 
 def test_the_qp_constraints_hold_at_its_solution(solved):
-    filt, states, proposed, sol, actions, info = solved
+    filt, states, proposed, sol, actions, info, _ = solved
     lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     u = np.asarray(sol.u)
     assert np.all(sol.solved)
@@ -91,7 +91,7 @@ def test_the_qp_constraints_hold_at_its_solution(solved):
 
 
 def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
-    filt, states, proposed, sol, actions, info = solved
+    filt, states, proposed, sol, actions, info, _ = solved
     u_ref = jax.vmap(lambda p: cbf_module.to_inputs(WORLD, p))(proposed)
     lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     rows = np.einsum("bcn,bn->bc", sol.coeffs, np.asarray(u_ref).reshape(BATCH, -1)) + sol.rhs
@@ -100,6 +100,22 @@ def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
     assert kept.any()
     np.testing.assert_allclose(np.asarray(sol.u)[kept], np.asarray(u_ref)[kept], atol=1e-6)
     assert np.all(np.asarray(info.use_learned)[kept])
+
+
+def test_the_stacked_qps_are_those_the_filter_solves(solved):
+    """`CBFFilter.qps` (the solver benchmark's QPs) holds the rows the solution meets."""
+    filt, _, _, sol, _, _, qps = solved
+    n = WORLD.n_agents
+    u, slack = np.asarray(sol.u), np.asarray(sol.slack).reshape(BATCH, -1)
+    if filt.decentralised:  # car i's QP: its inputs, then its k slacks
+        x = np.concatenate([u, slack.reshape(BATCH, n, -1)], axis=-1)
+    else:
+        x = np.concatenate([u.reshape(BATCH, -1), slack], axis=-1)[:, None]
+    assert qps.q_lin.shape == x.shape == (BATCH, n if filt.decentralised else 1, x.shape[-1])
+    residual = np.einsum("bqrx,bqx->bqr", qps.g, x) - qps.h
+    assert residual.max() <= 1e-3 * (1 + np.abs(qps.h).max())
+    cbf_rows = slack.shape[-1] // (n if filt.decentralised else 1)
+    assert np.any(residual[..., :cbf_rows] > -1e-3)  # some CBF rows are active
 
 
 def test_the_cbf_rows_are_the_second_derivative_of_the_distance_under_the_step():

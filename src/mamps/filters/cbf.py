@@ -156,16 +156,43 @@ class QPSolution(NamedTuple):
     feasible: Array  # (N,) bool: ... and its slacks are within SLACK_TOLERANCE
 
 
-def _solve(q_diag: Array, q_lin: Array, g: Array, h: Array) -> Array:
-    """The solution x of min 1/2 x'diag(q_diag)x + q_lin'x s.t. g x <= h, by qpax, in float64.
+class QPData(NamedTuple):
+    """One slack-relaxed CBF-QP: min 1/2 x' diag(q_diag) x + q_lin' x s.t. g x <= h.
+
+    x = [u, slack]: the inputs (2 n) of the QP's cars, then one slack per CBF row. May carry
+    leading batch axes (one QP each).
+    """
+
+    q_diag: Array  # (2 n + C,) the cost's diagonal Hessian
+    q_lin: Array  # (2 n + C,) the cost's linear term
+    g: Array  # (2 C + 4 n, 2 n + C) the inequality rows: CBF rows, then the box, slack >= 0
+    h: Array  # (2 C + 4 n,)
+
+
+def qp_data(u_ref: Array, coeffs: Array, rhs: Array, lower: Array, upper: Array) -> QPData:
+    """The QP of rows coeffs @ u + slack >= -rhs, slack >= 0 and lower <= u <= upper.
+
+    Its cost is 1/2 |u - u_ref|^2 + SLACK_PENALTY sum(slack) + 1/2 SLACK_QUADRATIC
+    sum(slack^2) (up to a constant); u_ref, lower and upper are (2 n,), coeffs (C, 2 n).
+    """
+    n_u, n_c = u_ref.shape[0], rhs.shape[0]
+    q_diag = jnp.concatenate([jnp.ones(n_u), jnp.full(n_c, SLACK_QUADRATIC)])
+    q_lin = jnp.concatenate([-u_ref, jnp.full(n_c, SLACK_PENALTY)])
+    g_box, h_box = _box_rows(lower, upper, n_u, n_c)
+    g_cbf = -jnp.concatenate([coeffs, jnp.eye(n_c)], axis=1)
+    return QPData(q_diag, q_lin, jnp.concatenate([g_cbf, g_box]), jnp.concatenate([rhs, h_box]))
+
+
+def solve_qp(qp: QPData) -> Array:
+    """The solution x (float32) of `qp` by qpax in float64: the filters' one solver.
 
     float64 because qpax floors its slacks and duals at sqrt(eps): in float32 the
     complementarity residual of a constraint at the slack penalty's dual (1e3) stays near
-    0.3, far above any useful tolerance; in float64 it is 1.5e-5. The arguments may carry
-    leading batch axes (see `_solve_many`).
+    0.3, far above any useful tolerance; in float64 it is 1.5e-5. `qp` may carry leading
+    batch axes (see `_solve_many`).
     """
-    batch = q_lin.shape[:-1]
-    flat = [a.reshape(-1, *a.shape[len(batch) :]) for a in (q_diag, q_lin, g, h)]
+    batch = qp.q_lin.shape[:-1]
+    flat = [a.reshape(-1, *a.shape[len(batch) :]) for a in qp]
     return _solve_many(*flat).reshape(*batch, -1)
 
 
@@ -230,14 +257,10 @@ def _qp(u_ref: Array, coeffs: Array, rhs: Array, lower: Array, upper: Array) -> 
     `SOLVED_TOLERANCE`.
     """
     n_u, n_c = u_ref.shape[0], rhs.shape[0]
-    q_diag = jnp.concatenate([jnp.ones(n_u), jnp.full(n_c, SLACK_QUADRATIC)])
-    q_lin = jnp.concatenate([-u_ref, jnp.full(n_c, SLACK_PENALTY)])
-    g_box, h_box = _box_rows(lower, upper, n_u, n_c)
-    g_cbf = -jnp.concatenate([coeffs, jnp.eye(n_c)], axis=1)
-    g, h = jnp.concatenate([g_cbf, g_box]), jnp.concatenate([rhs, h_box])
-    x = _solve(q_diag, q_lin, g, h)
+    qp = qp_data(u_ref, coeffs, rhs, lower, upper)
+    x = solve_qp(qp)
     u, slack = x[:n_u], jnp.maximum(x[n_u:], 0.0)
-    solved = jnp.all(jnp.isfinite(x)) & jnp.all(g @ x - h <= SOLVED_TOLERANCE)
+    solved = jnp.all(jnp.isfinite(x)) & jnp.all(qp.g @ x - qp.h <= SOLVED_TOLERANCE)
     active = coeffs @ u + slack + rhs <= ACTIVE_GAP  # (C,)
     cars = jnp.abs(coeffs).reshape(n_c, -1, 2).sum(-1) > 0  # (C, n): the rows' cars
     free = ~jnp.any(active[:, None] & cars, axis=0)
@@ -250,16 +273,13 @@ def _qp(u_ref: Array, coeffs: Array, rhs: Array, lower: Array, upper: Array) -> 
     return u, jnp.where(ref_ok, 0.0, slack), solved | ref_ok
 
 
-def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: float) -> QPSolution:
-    """The centralised QP: all N inputs, one constraint per car pair and car-obstacle pair."""
+def central_rows(world: CarWorld, state: CarState, alpha: float) -> tuple[Array, Array]:
+    """(coeffs (C, 2 N), rhs (C,)): one CBF row per car pair and car-obstacle pair."""
     n, m = world.n_agents, world.n_obstacles
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     pairs += [(i, n + k) for i in range(n) for k in range(m)]
     if not pairs:
-        lower, upper = input_bounds(world, state)
-        u = jnp.clip(u_ref, lower, upper)
-        ok = jnp.ones(n, bool)
-        return QPSolution(u, jnp.zeros(0), jnp.zeros((0, 2 * n)), jnp.zeros(0), ok, ok)
+        return jnp.zeros((0, 2 * n)), jnp.zeros(0)
     ii = jnp.asarray([p[0] for p in pairs], jnp.int32)
     jj = jnp.asarray([p[1] for p in pairs], jnp.int32)
     own, theirs, drift = jax.vmap(lambda i, j: _pair_terms(world, state, alpha, i, j))(ii, jj)
@@ -267,8 +287,18 @@ def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: floa
     coeffs = jnp.zeros((len(pairs), n, 2))
     coeffs = coeffs.at[rows, ii].add(own)
     coeffs = coeffs.at[rows, jnp.minimum(jj, n - 1)].add(theirs)
-    coeffs = coeffs.reshape(len(pairs), 2 * n)
+    return coeffs.reshape(len(pairs), 2 * n), drift
+
+
+def central_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: float) -> QPSolution:
+    """The centralised QP: all N inputs, one constraint per car pair and car-obstacle pair."""
+    n = world.n_agents
+    coeffs, drift = central_rows(world, state, alpha)
     lower, upper = input_bounds(world, state)
+    if not drift.shape[0]:
+        u = jnp.clip(u_ref, lower, upper)
+        ok = jnp.ones(n, bool)
+        return QPSolution(u, jnp.zeros(0), jnp.zeros((0, 2 * n)), jnp.zeros(0), ok, ok)
     u, slack, ok = _qp(u_ref.ravel(), coeffs, drift, lower.ravel(), upper.ravel())
     feasible = ok & jnp.all(slack <= SLACK_TOLERANCE)
     return QPSolution(
@@ -292,24 +322,36 @@ def nearest(world: CarWorld, state: CarState, k: int) -> Array:
     return jax.lax.top_k(-d, k)[1].astype(jnp.int32)
 
 
+def decentral_rows(world: CarWorld, state: CarState, alpha: float) -> tuple[Array, Array]:
+    """(own (N, k, 2), rhs (N, k)): car i's rows against its k nearest objects.
+
+    own holds each row's coefficients on car i's inputs, rhs its share of the rest (half
+    for a car pair, all of it for an obstacle); k = min(NEIGHBOURS, N - 1 + M).
+    """
+    n = world.n_agents
+    k = min(NEIGHBOURS, n - 1 + world.n_obstacles)
+    if k == 0:
+        return jnp.zeros((n, 0, 2)), jnp.zeros((n, 0))
+    hood = nearest(world, state, k)
+
+    def one(i: Array, js: Array) -> tuple[Array, Array]:
+        own, _, drift = jax.vmap(lambda j: _pair_terms(world, state, alpha, i, j))(js)
+        return own, jnp.where(js < n, 0.5, 1.0) * drift
+
+    return jax.vmap(one)(jnp.arange(n), hood)
+
+
 def decentral_solution(world: CarWorld, state: CarState, u_ref: Array, alpha: float) -> QPSolution:
     """The decentralised QPs: car i's inputs, its k nearest neighbours, shared responsibility."""
     n = world.n_agents
-    k = min(NEIGHBOURS, n - 1 + world.n_obstacles)
+    own, rhs = decentral_rows(world, state, alpha)
+    k = rhs.shape[1]
     lower, upper = input_bounds(world, state)
     if k == 0:
         u = jnp.clip(u_ref, lower, upper)
         ok = jnp.ones(n, bool)
         return QPSolution(u, jnp.zeros(0), jnp.zeros((0, 2 * n)), jnp.zeros(0), ok, ok)
-    hood = nearest(world, state, k)
-
-    def one(i: Array, js: Array, ref: Array, lo: Array, hi: Array) -> tuple[Array, ...]:
-        own, _, drift = jax.vmap(lambda j: _pair_terms(world, state, alpha, i, j))(js)
-        share = jnp.where(js < n, 0.5, 1.0)
-        u, slack, ok = _qp(ref, own, share * drift, lo, hi)
-        return u, slack, ok, own, share * drift
-
-    u, slack, ok, own, rhs = jax.vmap(one)(jnp.arange(n), hood, u_ref, lower, upper)
+    u, slack, ok = jax.vmap(_qp)(u_ref, own, rhs, lower, upper)
     coeffs = jnp.zeros((n, k, n, 2)).at[jnp.arange(n), :, jnp.arange(n)].set(own)
     return QPSolution(
         u=u,
@@ -351,13 +393,30 @@ class CBFFilter(eqx.Module):
         self.decentralised = bool(decentralised)
         self.alpha = float(alpha)
 
-    def solution(self, state: CarState, proposed: Array) -> QPSolution:
-        """The QP's solution for `proposed` at `state` (what `__call__` executes)."""
+    def reference(self, proposed: Array) -> Array:
+        """u_ref (N, 2): the proposal's inputs (`to_inputs`), braking for a non-finite one."""
         proposed, finite = prepare(self.world, proposed)
         brake = jnp.stack([-jnp.ones(self.world.n_agents), jnp.zeros(self.world.n_agents)], -1)
-        u_ref = jnp.where(finite[:, None], to_inputs(self.world, proposed), brake)
+        return jnp.where(finite[:, None], to_inputs(self.world, proposed), brake)
+
+    def solution(self, state: CarState, proposed: Array) -> QPSolution:
+        """The QP's solution for `proposed` at `state` (what `__call__` executes)."""
         solve = decentral_solution if self.decentralised else central_solution
-        return solve(self.world, state, u_ref, self.alpha)
+        return solve(self.world, state, self.reference(proposed), self.alpha)
+
+    def qps(self, state: CarState, proposed: Array) -> QPData:
+        """The QPs that `solution` solves, stacked: one (`cbf`) or one per car (`cbf-dec`).
+
+        For comparing solvers on the same problems (benchmarks/qp_solvers.py).
+        """
+        u_ref = self.reference(proposed)
+        lower, upper = input_bounds(self.world, state)
+        if self.decentralised:
+            own, rhs = decentral_rows(self.world, state, self.alpha)
+            return jax.vmap(qp_data)(u_ref, own, rhs, lower, upper)
+        coeffs, rhs = central_rows(self.world, state, self.alpha)
+        qp = qp_data(u_ref.ravel(), coeffs, rhs, lower.ravel(), upper.ravel())
+        return QPData(*(a[None] for a in qp))
 
     def __call__(self, state: CarState, proposed: Array) -> tuple[Array, FilterInfo]:
         """The filtered actions (N, 2) for `proposed` at `state`, and what the QP did."""
