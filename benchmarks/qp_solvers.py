@@ -12,10 +12,12 @@ N = 4, `cbf-dec` at N = 256. Each solver's tolerance is the library's (1e-4).
 
 Per row: median time per decision (host solvers: the sum over its QPs) and per QP (qpax: a
 decision's time over its QPs), the ratio to qpax per QP, the fraction of QPs the solver
-failed (its x not finite or missing a row by more than 1e-3), and on the others, against a
-tight reference (proxsuite at 1e-9, on the QPs it solved): the largest excess cost
-(relative to max(1, |cost|)), the largest error in the inputs u, and the fraction of QPs
-with u within 2e-3 (the tolerance of `executed_as_proposed`). qpax's interior-point
+failed (its x not finite or missing a row by more than 1e-3), and on the QPs with an active
+row (where the clipped proposal breaks a row: the others' solution is the clipped proposal,
+which the filter executes without asking the solver) that it and a tight reference
+(proxsuite at 1e-9) solved: the fraction with an excess cost above 1e-3 (relative to
+max(1, |cost|)), the largest excess cost, the largest error in the inputs u, and the
+fraction with u within 2e-3 (the tolerance of `executed_as_proposed`). qpax's interior-point
 iterate stays up to about 1e-2 inside active bounds; the filter replaces the inputs of a
 car in no active row by its clipped proposal (`mamps.filters.cbf`), which this table does
 not do. Needs the dev extra (osqp,
@@ -122,15 +124,15 @@ def main() -> None:
     tol = SOLVER_TOLERANCE
     print(
         "| N | method | QPs / decision | solver | median us / decision | median us / QP | "
-        "per QP / qpax | failed | max objective gap | max abs u error | u within 2e-3 |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|"
+        "per QP / qpax | failed | cost gap > 1e-3 | max cost gap | max abs u error | "
+        "u within 2e-3 |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
     cases = [
         (CarWorld(n_agents=4, n_obstacles=4), "cbf", args.samples),
         (CarWorld(n_agents=4, n_obstacles=4), "cbf-dec", args.samples),
         (large_world(256), "cbf-dec", args.large_samples),
     ]
-    for world, method, samples in cases:
+    for world, method, samples in (c for c in cases if c[2] > 0):
         filt = CBFFilter(world, decentralised=method == "cbf-dec")
         states, proposed = mid_episode_states(world, samples)
         decisions = jax.jit(jax.vmap(filt.qps))(states, proposed)
@@ -149,28 +151,45 @@ def main() -> None:
             ("proxsuite", x_prox, np.median(t_prox.reshape(-1, per).sum(1)), np.median(t_prox)),
         ]
         known = [not failed(qp, r) for qp, r in zip(qps, reference, strict=True)]
+        hard = [not trivial(qp, n_u) for qp in qps]
         for name, xs, decision, one in rows:
             fails = np.asarray([failed(qp, x) for qp, x in zip(qps, xs, strict=True)])
             pairs = [
                 (qp, x, r)
-                for qp, x, r, ok, bad in zip(qps, xs, reference, known, fails, strict=True)
-                if ok and not bad
+                for qp, x, r, ok, bad, h in zip(qps, xs, reference, known, fails, hard, strict=True)
+                if ok and h and not bad
             ]
-            gap = max(objective(qp, x) - objective(qp, r) for qp, x, r in pairs)
+            gaps = np.asarray([objective(qp, x) - objective(qp, r) for qp, x, r in pairs])
             errors = np.asarray([np.max(np.abs(x[:n_u] - r[:n_u])) for _, x, r in pairs])
             print(
                 f"| {world.n_agents} | {method} | {per} | {name} | {decision * 1e6:.0f} | "
-                f"{one * 1e6:.1f} | {one / base:.2f} | {fails.mean():.3f} | {gap:.1e} | "
-                f"{errors.max():.1e} | {np.mean(errors <= 2e-3):.3f} |",
+                f"{one * 1e6:.1f} | {one / base:.2f} | {fails.mean():.3f} | "
+                f"{np.mean(gaps > 1e-3):.3f} | {gaps.max():.1e} | {errors.max():.1e} | "
+                f"{np.mean(errors <= 2e-3):.3f} |",
                 flush=True,
             )
-        print(f"reference (proxsuite at 1e-9) solved {np.mean(known):.3f} of {len(qps)} QPs")
+        print(
+            f"{world.n_agents} {method}: {len(qps)} QPs, {np.mean(hard):.3f} of them with an "
+            f"active row; the reference (proxsuite at 1e-9) solved {np.mean(known):.3f}"
+        )
 
 
 def failed(qp: tuple[np.ndarray, ...], x: np.ndarray) -> bool:
     """x is not finite or misses a row of `qp` by more than FAILED."""
     _, _, g, h = qp
     return not (np.all(np.isfinite(x)) and np.max(g @ x - h) <= FAILED)
+
+
+def trivial(qp: tuple[np.ndarray, ...], n_u: int) -> bool:
+    """The clipped u_ref with no slack meets every row: it is the solution (no row active).
+
+    The filter executes it without the solver (`mamps.filters.cbf`).
+    """
+    _, q_lin, g, h = qp
+    rows = len(q_lin) - n_u
+    upper, lower = h[rows : rows + n_u], -h[rows + n_u : rows + 2 * n_u]
+    x = np.concatenate([np.clip(-q_lin[:n_u], lower, upper), np.zeros(rows)])
+    return bool(np.max(g @ x - h) <= 0)
 
 
 def objective(qp: tuple[np.ndarray, ...], x: np.ndarray) -> float:
