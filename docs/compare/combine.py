@@ -4,34 +4,75 @@ Each run's folder holds its compare.json, written by the `mamps compare` command
 its compare.md.
 
 Run from the repository root: `.venv/bin/python docs/compare/combine.py`; writes
-docs/compare/compare.md and docs/compare/compare.png.
+docs/compare/compare.md and docs/compare/compare.png, and prints each run's short table
+(the columns of docs/filters.md) with its command.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
+from typing import Any
 
 from mamps.compare import plot
 from mamps.experiments import markdown_table
 
 HERE = Path(__file__).parent
-ORDER = ("3a3o", "3a4o", "4a3o", "4a4o", "n64", "n256")
-"""The runs' folders, in the order of the table (the CBF gain sweep, alpha/, stays apart)."""
+ORDER = ("3a3o", "3a4o", "4a3o", "4a4o", "maddpg", "n64", "n256")
+"""The runs' folders (the CBF gain sweep, alpha/, stays apart)."""
+POLICIES = ("goal", "maddpg-shielded", "maddpg")
+"""The order of the policies within a setting."""
+
+
+def short_table(rows: list[dict[str, Any]]) -> str:
+    """The rows in the columns of docs/filters.md."""
+    head = (
+        "| setting | policy (episodes) | method | Pr(safe) [95% CI] | Pr(goal) [95% CI] | "
+        "Pr(stuck) | intervention | infeasible QP | decision us, median / p99 |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for r in rows:
+        method = r["method"]
+        if method == "mamps":
+            method = f"mamps ({r['backup']})"
+        elif r.get("alpha") is not None:
+            method = f"{method} (alpha {r['alpha']:g})"
+        infeasible = r["infeasible_fraction"]
+        infeasible = "-" if infeasible is None or math.isnan(infeasible) else f"{infeasible:.3f}"
+        lines.append(
+            f"| {r['agents']}A{r['obstacles']}O | {r['policy']} ({r['episodes']}) | {method} | "
+            f"{_ci(r, 'pr_safe')} | {_ci(r, 'pr_goal')} | {r['pr_stuck']:.3f} | "
+            f"{r['backup_fraction']:.3f} | {infeasible} | "
+            f"{r['latency_us_median']:.0f} / {r['latency_us_p99']:.0f} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def _ci(row: dict[str, Any], key: str) -> str:
+    low, high = row[f"{key}_ci"]
+    return f"{row[key]:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def _order(row: dict[str, Any]) -> tuple[int, int, int]:
+    policy = POLICIES.index(row["policy"]) if row["policy"] in POLICIES else len(POLICIES)
+    return (row["agents"] > 4, row["agents"] * 100 + row["obstacles"], policy)
 
 
 def main() -> None:
-    """Write compare.md and compare.png from the runs' folders."""
+    """Write compare.md and compare.png from the runs' folders; print the short tables."""
     rows, commands = [], []
     for name in ORDER:
         folder = HERE / name
         if not (folder / "compare.json").is_file():
             continue
         run = json.loads((folder / "compare.json").read_text())["rows"]
-        # the large-N runs also hold a few 4A4O episodes, for decision times in one run
-        rows += [r for r in run if not name.startswith("n") or r["agents"] > 4]
         made = (folder / "compare.md").read_text().split("Produced by `")[1].split("`")[0]
         commands.append(f"- {name}/: `{made}`")
+        rows += run
+        print(f"`{made}` ([compare/{name}/](compare/{name}/)):\n\n{short_table(run)}")
+    rows.sort(key=_order)  # stable: each run's methods keep their order
     (HERE / "compare.md").write_text(
         "# MAMPS beside CBF-QP and ORCA: every run\n\n"
         + "\n".join(commands)
