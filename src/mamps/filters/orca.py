@@ -57,8 +57,9 @@ NEIGHBOUR_DISTANCE = 3.0
 """Other cars and obstacles within this distance (m) of a car's centre are considered."""
 MAX_NEIGHBOURS = 10
 """At most this many nearest other cars are considered."""
-KEPT_OBJECTS = 2**20
-"""Agents and obstacle vertices of the simulators a compiled program keeps, in all."""
+KEPT_OBJECTS = 2**18
+"""Agents and obstacle vertices of the simulators a compiled program keeps, in all (about
+200 bytes each: some 50 MB; 7,000 scenes of 4 cars and 4 obstacles, 113 of 256 and 256)."""
 
 
 class OrcaParameters(eqx.Module):
