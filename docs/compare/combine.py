@@ -5,7 +5,7 @@ its compare.md.
 
 Run from the repository root: `.venv/bin/python docs/compare/combine.py`; writes
 docs/compare/compare.md and docs/compare/compare.png, and prints each run's short table
-(the columns of docs/filters.md) with its command.
+(the columns of docs/filters.md) with its command, and the rows against the targets.
 """
 
 from __future__ import annotations
@@ -34,11 +34,7 @@ def short_table(rows: list[dict[str, Any]]) -> str:
     )
     lines = []
     for r in rows:
-        method = r["method"]
-        if method == "mamps":
-            method = f"mamps ({r['backup']})"
-        elif r.get("alpha") is not None:
-            method = f"{method} (alpha {r['alpha']:g})"
+        method = _label(r)
         infeasible = r["infeasible_fraction"]
         infeasible = "-" if infeasible is None or math.isnan(infeasible) else f"{infeasible:.3f}"
         lines.append(
@@ -48,6 +44,43 @@ def short_table(rows: list[dict[str, Any]]) -> str:
             f"{r['latency_us_median']:.0f} / {r['latency_us_p99']:.0f} |"
         )
     return head + "\n".join(lines) + "\n"
+
+
+def targets_table(rows: list[dict[str, Any]]) -> str:
+    """Per setting and policy: who is safe in every agent-episode, and MAMPS's Pr(goal) gap.
+
+    The gap is the best filter's Pr(goal) (every method but none) less MAMPS's.
+    """
+    head = (
+        "| setting | policy (episodes) | filters with Pr(safe) = 1 | MAMPS Pr(goal) | "
+        "best filter's Pr(goal) | gap |\n|---|---|---|---|---|---|\n"
+    )
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        key = (f"{r['agents']}A{r['obstacles']}O", r["policy"], r["episodes"])
+        groups.setdefault(key, []).append(r)
+    lines = []
+    for (setting, policy, episodes), group in groups.items():
+        filters = [r for r in group if r["method"] != "none"]
+        mamps = [r for r in filters if r["method"] == "mamps"]
+        if not mamps:
+            continue
+        safe = [_label(r) for r in filters if r["pr_safe"] == 1.0]
+        best = max(filters, key=lambda r: r["pr_goal"])
+        gap = best["pr_goal"] - mamps[0]["pr_goal"]
+        lines.append(
+            f"| {setting} | {policy} ({episodes}) | {', '.join(safe) or '-'} | "
+            f"{mamps[0]['pr_goal']:.3f} | {best['pr_goal']:.3f} ({_label(best)}) | {gap:.3f} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def _label(row: dict[str, Any]) -> str:
+    if row["method"] == "mamps":
+        return f"mamps ({row['backup']})"
+    if row.get("alpha") is not None:
+        return f"{row['method']} (alpha {row['alpha']:g})"
+    return row["method"]
 
 
 def _ci(row: dict[str, Any], key: str) -> str:
@@ -80,6 +113,7 @@ def main() -> None:
         + markdown_table(rows)
     )
     plot(rows, HERE / "compare.png")
+    print(f"Against the targets:\n\n{targets_table(rows)}")
 
 
 if __name__ == "__main__":
