@@ -52,19 +52,19 @@ def random_actions(world: CarWorld, count: int, seed: int = 2) -> jax.Array:
 
 @pytest.fixture(scope="module", params=["cbf", "cbf-dec"])
 def solved(request):
-    """(filter, states, proposals, solutions, actions, infos) of one batch, compiled once."""
+    """(filter, states, proposals, solutions, actions, infos, QPs) of one batch, compiled once."""
     filt = make_filter(WORLD, request.param)
     states, proposed = random_states(WORLD, BATCH), random_actions(WORLD, BATCH)
 
     def both(s: CarState, p: jax.Array):
-        return filt.solution(s, p), filt(s, p)
+        return filt.solution(s, p), filt(s, p), filt.qps(s, p)
 
-    sol, (actions, info) = jax.jit(jax.vmap(both))(states, proposed)
-    return filt, states, proposed, jax.device_get(sol), actions, info
+    sol, (actions, info), qps = jax.jit(jax.vmap(both))(states, proposed)
+    return filt, states, proposed, jax.device_get(sol), actions, info, jax.device_get(qps)
 
 
 def test_the_qp_constraints_hold_at_its_solution(solved):
-    filt, states, proposed, sol, actions, info = solved
+    filt, states, proposed, sol, actions, info, _ = solved
     lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     u = np.asarray(sol.u)
     assert np.all(sol.solved)
@@ -91,7 +91,7 @@ def test_the_qp_constraints_hold_at_its_solution(solved):
 
 
 def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
-    filt, states, proposed, sol, actions, info = solved
+    filt, states, proposed, sol, actions, info, _ = solved
     u_ref = jax.vmap(lambda p: cbf_module.to_inputs(WORLD, p))(proposed)
     lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
     rows = np.einsum("bcn,bn->bc", sol.coeffs, np.asarray(u_ref).reshape(BATCH, -1)) + sol.rhs
@@ -100,6 +100,22 @@ def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
     assert kept.any()
     np.testing.assert_allclose(np.asarray(sol.u)[kept], np.asarray(u_ref)[kept], atol=1e-6)
     assert np.all(np.asarray(info.use_learned)[kept])
+
+
+def test_the_stacked_qps_are_those_the_filter_solves(solved):
+    """`CBFFilter.qps` (the solver benchmark's QPs) holds the rows the solution meets."""
+    filt, _, _, sol, _, _, qps = solved
+    n = WORLD.n_agents
+    u, slack = np.asarray(sol.u), np.asarray(sol.slack).reshape(BATCH, -1)
+    if filt.decentralised:  # car i's QP: its inputs, then its k slacks
+        x = np.concatenate([u, slack.reshape(BATCH, n, -1)], axis=-1)
+    else:
+        x = np.concatenate([u.reshape(BATCH, -1), slack], axis=-1)[:, None]
+    assert qps.q_lin.shape == x.shape == (BATCH, n if filt.decentralised else 1, x.shape[-1])
+    residual = np.einsum("bqrx,bqx->bqr", qps.g, x) - qps.h
+    assert residual.max() <= 1e-3 * (1 + np.abs(qps.h).max())
+    cbf_rows = slack.shape[-1] // (n if filt.decentralised else 1)
+    assert np.any(residual[..., :cbf_rows] > -1e-3)  # some CBF rows are active
 
 
 def test_the_cbf_rows_are_the_second_derivative_of_the_distance_under_the_step():
@@ -178,6 +194,34 @@ def test_orca_velocities_are_rvo2s_for_a_hand_built_scene():
     np.testing.assert_allclose(batched[1], expected, atol=1e-5)
     same = orca_module.track(world, state, preferred)
     np.testing.assert_allclose(same, proposed, atol=1e-4)  # ORCA's "no change" keeps it
+
+
+def test_kept_rvo2_simulators_give_a_fresh_simulators_velocities():
+    world = CarWorld(n_agents=6, n_obstacles=4)
+    params = orca_module.parameters(world)
+    kept = orca_module.KeptSimulators(params)
+    starts = [world.reset(jax.random.key(k)) for k in range(2)]
+    obstacles = [np.asarray(s.obstacles) for s in starts]
+    positions = [np.asarray(s.positions, float) for s in starts]
+    velocities = [np.zeros((6, 2)) for _ in starts]
+    rng = np.random.default_rng(0)
+    changed = 0
+    for _ in range(25):
+        for k in range(2):  # two episodes interleaved, as in a batch of episodes
+            preferred = velocities[k] + rng.uniform(-0.5, 0.5, (6, 2))
+            args = (positions[k], velocities[k], preferred, obstacles[k])
+            fresh = orca_module.orca_velocities(params, *args)
+            np.testing.assert_array_equal(kept(*args), fresh)
+            changed += not np.allclose(fresh, preferred, atol=1e-3)
+            velocities[k] = fresh.astype(float)
+            positions[k] = positions[k] + 4 * world.dt * velocities[k]
+    assert len(kept) == 2 and changed > 5  # one simulator per layout; ORCA acted
+    # beyond its budget of agents and obstacle vertices the least recently used one goes
+    small = orca_module.KeptSimulators(params, objects=6 + 4 * params.sides)
+    for k in (0, 1, 0):
+        args = (positions[k], velocities[k], velocities[k], obstacles[k])
+        np.testing.assert_array_equal(small(*args), orca_module.orca_velocities(params, *args))
+    assert len(small) == 1
 
 
 @pytest.mark.parametrize("method", ["cbf", "cbf-dec", "orca"])
