@@ -293,6 +293,7 @@ def sweep(lo: jax.Array, hi: jax.Array, gap: jax.Array, window: int, wide: int, 
         pytest.param(16, marks=[pytest.mark.slow, pytest.mark.xdist_group("sweep_16")]),
     ],
 )
+@pytest.mark.slow
 def test_sweep_pairs_finds_every_overlapping_pair_once(window: int, short: float) -> None:
     """Points, small and tall boxes, a crowd, spread along x and y: the exact set of pairs,
     none twice (a short window or no short height sends boxes to the wide rows)."""

@@ -122,6 +122,7 @@ def test_brake_to_rest_lands_on_zero_and_stays() -> None:
         rest_steps(1.0, 1.0, 0)
 
 
+@pytest.mark.slow
 def test_check_system_passes_exact_rest_and_names_the_fused_multiply_add() -> None:
     states = cart_states(3, 3)
     assert check_system(Carts(), states) == {"states": 64, "agent_states": 192}
@@ -134,6 +135,7 @@ def test_check_system_passes_exact_rest_and_names_the_fused_multiply_add() -> No
     assert "brake_to_rest" in str(e.value)
 
 
+@pytest.mark.slow
 def test_check_system_reads_declared_per_agent_arrays_with_as_many_lights_as_carts() -> None:
     # M == N: the lights have N rows and change at every step; they are not the agents'
     states = cart_states(3, 3)
@@ -146,6 +148,7 @@ def test_check_system_reads_declared_per_agent_arrays_with_as_many_lights_as_car
     assert mamps.brake_to_rest is brake_to_rest and mamps.rest_steps is rest_steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backup", ["brake", "swerve"])
 def test_the_car_worlds_braking_reaches_exact_rest(backup: str) -> None:
     # The car world clips its speed to [0, max_speed] in the Euler step, so braking lands on
@@ -160,6 +163,7 @@ def test_the_car_worlds_braking_reaches_exact_rest(backup: str) -> None:
     assert bool(jnp.all(states.agents[..., 2] == 0))
 
 
+@pytest.mark.slow
 def test_the_shield_is_the_one_place_for_non_finite_actions() -> None:
     # Carts.step does nothing about NaN or inf (a NaN action would make a NaN state): the
     # shield gives those carts their backup action, for every method that shields.

@@ -376,6 +376,7 @@ def _environment(**extra: str) -> dict[str, str]:
     return {**{k: v for k, v in os.environ.items() if k not in unset}, **extra}
 
 
+@pytest.mark.slow
 def test_import_mamps_is_light_and_changes_no_jax_setting():
     code = (
         "import os, sys, jax\n"
@@ -415,6 +416,7 @@ def test_configure_cpu_settings_from_arguments_and_environment():
         cpu_settings(True, None, {})  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_configure_cpu_sets_both_before_the_first_computation_and_refuses_after():
     code = (
         "import os, jax, mamps\n"
@@ -438,6 +440,7 @@ def test_configure_cpu_sets_both_before_the_first_computation_and_refuses_after(
     ]
 
 
+@pytest.mark.slow
 def test_the_small_loop_threshold_puts_the_shield_loops_in_one_function():
     # This process ran mamps.configure_cpu() before its first computation (tests/conftest.py).
     world = mamps.CarWorld(n_agents=4, n_obstacles=4)

@@ -103,6 +103,7 @@ def test_a_checkpoint_without_the_field_counts_as_300(tmp_path):
         ckpt.check_world(old, header, dataclasses.replace(WORLD, episode_steps=40), may_differ=())
 
 
+@pytest.mark.slow
 def test_evaluate_runs_and_records_the_length_in_every_output(tmp_path):
     out = {name: tmp_path / f"out.{name}" for name in ("json", "csv", "npz")}
     main(

@@ -155,6 +155,7 @@ def test_liveness_metrics_match_hand_counts():
     assert s["backup_fraction"] == pytest.approx(30 / (8 * T_LIVE))
 
 
+@pytest.mark.slow
 def test_outcomes_of_hand_built_episodes():
     out = outcomes(_liveness_episodes())
     np.testing.assert_array_equal(
@@ -328,6 +329,7 @@ def test_evaluate_json_schema_and_refusal(tmp_path):
         evaluate_command(command)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backup", ["brake", pytest.param("swerve", marks=pytest.mark.slow)])
 def test_cli_evaluate_backup_reaches_the_shield_and_every_output(tmp_path, backup):
     from mamps.cli import main

@@ -390,6 +390,7 @@ def test_early_decision_respects_short_horizons() -> None:
         np.testing.assert_array_equal(fast.iterations, slow.iterations, err_msg=str(horizon))
 
 
+@pytest.mark.slow
 def test_early_decision_is_false_for_non_finite_states_and_disturbed_worlds() -> None:
     world = CarWorld(n_agents=3, n_obstacles=1)
     base = np.array([[0.0, 0.0, 0.1, 0.0], [20.0, 0.0, 0.0, 0.0], [-20.0, 0.0, 0.0, 0.0]])

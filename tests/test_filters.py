@@ -63,6 +63,7 @@ def solved(request):
     return filt, states, proposed, jax.device_get(sol), actions, info, jax.device_get(qps)
 
 
+@pytest.mark.slow
 def test_the_qp_constraints_hold_at_its_solution(solved):
     filt, states, proposed, sol, actions, info, _ = solved
     lower, upper = jax.vmap(lambda s: cbf_module.input_bounds(WORLD, s))(states)
@@ -90,6 +91,7 @@ def test_the_qp_constraints_hold_at_its_solution(solved):
     assert np.all(np.abs(actions[..., 1]) <= WORLD.max_steer + 1e-6)
 
 
+@pytest.mark.slow
 def test_a_proposal_that_meets_every_row_is_kept_exactly(solved):
     filt, states, proposed, sol, actions, info, _ = solved
     u_ref = jax.vmap(lambda p: cbf_module.to_inputs(WORLD, p))(proposed)
@@ -118,6 +120,7 @@ def test_the_stacked_qps_are_those_the_filter_solves(solved):
     assert np.any(residual[..., :cbf_rows] > -1e-3)  # some CBF rows are active
 
 
+@pytest.mark.slow
 def test_the_cbf_rows_are_the_second_derivative_of_the_distance_under_the_step():
     """h'' + 2 alpha h' + alpha^2 h of the rows against finite differences of world.step."""
     world = CarWorld(n_agents=2, n_obstacles=1, dt=1e-3)
@@ -224,6 +227,7 @@ def test_kept_rvo2_simulators_give_a_fresh_simulators_velocities():
     assert len(small) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["cbf", "cbf-dec", "orca"])
 def test_bad_input_is_refused_or_handled_like_the_shields(method):
     filt = make_filter(WORLD, method)

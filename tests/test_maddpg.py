@@ -204,6 +204,7 @@ def test_buffer_wraps_around():
     np.testing.assert_array_equal(np.asarray(buf.data.obs[:, 0, 0]), [5, 6, 2, 3, 4])
 
 
+@pytest.mark.slow
 def test_buffer_samples_only_filled_rows():
     buf = rb.push(rb.empty_buffer(100, 1, 3), _rows(1, 3))
     got = rb.sample(buf, jax.random.PRNGKey(0), 1000)

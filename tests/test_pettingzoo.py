@@ -70,6 +70,7 @@ def test_spaces_and_reset() -> None:
     assert np.all(state.speeds == 0)  # a stable start
 
 
+@pytest.mark.slow
 def test_seeded_episodes_are_reproducible() -> None:
     def run(env: ParallelEnv, seed: int | None) -> list[object]:
         obs, _ = env.reset(seed=seed)
@@ -94,6 +95,7 @@ def test_seeded_episodes_are_reproducible() -> None:
     assert same(run(env1, 9), run(env2, 9))  # reset(seed) restarts it
 
 
+@pytest.mark.slow
 def test_step_matches_the_world_and_truncates() -> None:
     env = pettingzoo_env(n_agents=2, n_obstacles=1, seed=2, episode_steps=5)
     world: CarWorld = env.world
@@ -172,6 +174,7 @@ def test_render_rgb_array() -> None:
     assert pettingzoo_env(seed=0).render() is None
 
 
+@pytest.mark.slow
 def test_importing_mamps_does_not_import_pettingzoo() -> None:
     code = (
         "import sys, mamps; mamps.pettingzoo_env; "
@@ -237,6 +240,7 @@ def test_shield_stops_an_adversarial_policy_from_colliding() -> None:
 @pytest.mark.parametrize(
     ("backup", "other"), [("brake", "swerve"), ("swerve", "brake"), ("committed", "swerve")]
 )
+@pytest.mark.slow
 def test_shielded_env_uses_the_worlds_backup(backup: str, other: str) -> None:
     # Every step is the world's step of the shield's output, whose replaced actions are this
     # world's backup, and not the other backup's (the check can tell the two apart). The

@@ -33,6 +33,7 @@ def world(n: int, safety: str = "swept", **kw: object) -> CarWorld:
     )
 
 
+@pytest.mark.slow
 def test_the_memory_holds_the_plan_on_the_backup_and_plans_from_the_state_before_the_step() -> None:
     w = CarWorld(n_agents=4, n_obstacles=4, backup_policy="planned")
     start = w.reset(jax.random.key(0))
@@ -133,6 +134,7 @@ def _tracks(s: CarState, first: jax.Array) -> broad_phase.Tracks:
     return broad_phase.trajectories(w, s, first, w.recovery_horizon)
 
 
+@pytest.mark.slow
 def test_a_cars_backup_path_depends_on_its_own_first_action_alone() -> None:
     """`per_car`: changing the other cars' first actions leaves car 0's tracks as they were."""
     w = world(64)

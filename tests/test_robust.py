@@ -201,6 +201,7 @@ def test_zero_disturbance_is_the_exact_world(moving_states):
     np.testing.assert_array_equal(plain.slip, exact.slip)
 
 
+@pytest.mark.slow
 def test_the_disturbed_step_and_its_prediction():
     """Given slips move the positions by at most D v dt (non-finite ones: 0), and the
     prediction's slip grows by that bound plus the rounding allowance, for moving cars only."""

@@ -475,6 +475,7 @@ def test_is_recoverable_early_exit_equals_full_length_and_reference(
     assert 0.5 < np.asarray(fast).mean() < 1  # a mix of recoverable and not
 
 
+@pytest.mark.slow
 def test_default_horizon_is_the_fewest_states_that_stop_a_car_at_max_speed() -> None:
     world = CarWorld(n_agents=1, n_obstacles=0, backup_policy="brake")
     assert world.recovery_horizon == 121  # 120 float32 braking steps from 3.0, plus x_0
@@ -575,6 +576,7 @@ def test_the_same_policies_collide_without_the_shield(n: int, backup: str) -> No
 # --------------------------------------------------------------------------- Fig. 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("safety", "backup_policy"), modes_and_backups(fast=("swept", "brake")))
 def test_fig2_naive_stops_everyone_mamps_switches_two(safety: str, backup_policy: str) -> None:
     world = CarWorld(n_agents=3, n_obstacles=3, safety=safety, backup_policy=backup_policy)
@@ -792,6 +794,7 @@ def test_the_readme_loop_executes_only_states_the_shield_certified() -> None:
     assert intervened > 50  # the full-throttle cars need the shield often
 
 
+@pytest.mark.slow
 def test_shield_actions_is_the_first_output_under_jit_vmap_and_scan() -> None:
     world = CarWorld(n_agents=3)
     shield = Shield(world, method="mamps")

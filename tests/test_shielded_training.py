@@ -133,6 +133,7 @@ def buffers(crowded) -> Callable[[str], object]:
     return functools.cache(lambda kind: collect[kind]())
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group(BUFFERS)
 @pytest.mark.parametrize("backup", [pytest.param("brake", marks=pytest.mark.slow), "swerve"])
 def test_shielded_collection_executes_only_safe_shielded_actions(crowded, buffers, backup):

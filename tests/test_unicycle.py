@@ -39,6 +39,7 @@ def box_distance(p: np.ndarray, half: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.maximum(np.abs(p) - half, 0.0), axis=-1)
 
 
+@pytest.mark.slow
 def test_segment_box_distance_is_the_sampled_minimum() -> None:
     rng = np.random.default_rng(1)
     k = 4000
@@ -114,6 +115,7 @@ def test_backup_rests_exactly_within_the_horizon_and_check_system_passes() -> No
     assert mamps.check_system(SMALL, states) == {"states": 96, "agent_states": 576}
 
 
+@pytest.mark.slow
 def test_backup_brakes_and_turns_along_the_obstacle_keeping_it_on_the_right() -> None:
     world = us.UnicycleSwarm(n_agents=2, n_obstacles=1, area=2.0)
     box = jnp.asarray([[1.0, 1.0, 0.1, 0.3, 0.0]], jnp.float32)  # face at x = 0.9

@@ -296,6 +296,7 @@ def test_reset_at_scale_64_agents_16_obstacles() -> None:
     check_reset_batch(world, states)
 
 
+@pytest.mark.slow
 def test_reset_default_world_many_keys() -> None:
     world = CarWorld()
     states = batch_reset(world)(jax.random.split(jax.random.key(1), 2048))
@@ -723,6 +724,7 @@ def test_backup_brakes_by_its_rule_and_steers_by_the_policy(backup: str) -> None
     assert 0.2 < np.mean(gentle) < 0.5
 
 
+@pytest.mark.slow
 def test_the_committed_backup_holds_a_full_lock_steering_and_else_swerves() -> None:
     """A committed world's backup: a car whose memory holds a full lock (either way) steers
     so again, any other steers as the swerve; it brakes by the swerve's rule; `step`
@@ -812,6 +814,7 @@ def test_backup_is_a_function_of_the_state_alone() -> None:
 # ----------------------------------------------------------------------------- safety
 
 
+@pytest.mark.slow
 def test_closest_approach_test_matches_dense_subsampling() -> None:
     rng = np.random.default_rng(0)
     rel0 = rng.normal(size=(4000, 2)) * rng.choice([0.01, 0.3, 3.0], size=(4000, 1))
@@ -867,6 +870,7 @@ def test_swept_sees_agents_tunnel_through_each_other() -> None:
     np.testing.assert_array_equal(swept.safe_step(state, nxt), [False, False, True])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("safety", ["swept", pytest.param("sampled", marks=pytest.mark.slow)])
 def test_step_checks_equal_safe_step_and_stable(safety: str) -> None:
     # The fused rollout check the shield uses, against the two protocol calls, on transitions
