@@ -25,6 +25,7 @@ import math
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 
 import mamps
@@ -97,6 +98,60 @@ def measure_local(iters: int) -> None:
                        ppo_cfg.n_envs, 3)  # fmt: skip
 
 
+def profile_local(iters: int, backups: list[str], shapes: list[tuple[int, int]]) -> None:
+    """Seconds per env step of a PPO iteration's parts at 8A8O, with the shipped actor.
+
+    For each backup and (worlds x steps): the collection without a shield (observe, actor,
+    world step), the collection under MAMPS, and the update alone (GAE, epochs of
+    minibatches) on the shielded collection's samples.
+    """
+    from mamps.ppo import PPOConfig
+    from mamps.ppo import train as ppo_train
+    from mamps.ppo.policy import load_net, shipped_local_path
+
+    shipped = Path(mamps.__file__).parent / "policies" / "local" / "config.json"
+    base_cfg = PPOConfig(**json.loads(shipped.read_text())["train"])
+    net = load_net(shipped_local_path())[0]
+    for backup in backups:
+        world = CarWorld(
+            n_agents=8, n_obstacles=8, arena_half_width=math.sqrt(8) / 2, backup_policy=backup,
+            observation="local", episode_steps=424,
+        )  # fmt: skip
+        for n_envs, steps in shapes:
+            cfg = dataclasses.replace(base_cfg, n_envs=n_envs, rollout_steps=steps)
+            state = ppo_train.init_state(world, cfg)
+            start = ppo_train.start_worlds(state)
+            row = []
+            for shield in ("none", "mamps"):
+                collect = eqx.filter_jit(
+                    ppo_train.make_collect(world, dataclasses.replace(cfg, shield=shield))
+                )
+                s, _ = _best(collect, (net, start, state.key), iters)
+                row.append(s)
+            _, samples, _ = collect(net, start, state.key)
+            last = jax.numpy.zeros(samples.value.shape[1:])
+            update = eqx.filter_jit(ppo_train.make_update(cfg))
+            u, _ = _best(update, (net, state.opt_state, samples, last, state.key), iters)
+            n = cfg.steps_per_iter
+            print(
+                f"profile {backup:7s} {n_envs:4d} worlds x {steps:4d} steps: "
+                f"collect unshielded {1e3 * row[0] / n:7.3f} ms/env-step, "
+                f"under mamps {1e3 * row[1] / n:7.3f}, update {1e3 * u / n:7.3f}; "
+                f"iteration ~{n / (row[1] + u):6.0f} env-steps/s"
+            )
+
+
+def _best(fn, args: tuple, iters: int) -> tuple[float, object]:  # noqa: ANN001
+    """Best wall seconds of `iters` calls `fn(*args)` after one compiling call, and the result."""
+    out = jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
 def measure_evaluation(world: CarWorld, method: str, episodes: int, repeats: int) -> None:
     """Env steps/s of `episodes` batched episodes of the goal policy (compiled once)."""
     shield = None if method == "unshielded" else Shield(world, method)
@@ -123,10 +178,17 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--repeats", type=int, default=3, help="timed evaluation runs")
     parser.add_argument("--local", action="store_true", help="PPO (local) against MADDPG")
+    parser.add_argument("--profile", action="store_true", help="the PPO iteration's parts")
+    parser.add_argument("--backups", default="brake,swerve,planned", help="for --profile")
+    parser.add_argument("--shapes", default="64x32", help="worlds x steps for --profile")
     args = parser.parse_args()
     mamps.configure_cpu()
     dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
     print(f"# JAX CPU dispatch: {dispatch}")
+    if args.profile:
+        shapes = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
+        profile_local(args.iters, args.backups.split(","), shapes)  # type: ignore[arg-type]
+        return
     if args.local:
         measure_local(args.iters)
         return

@@ -139,6 +139,16 @@ def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
     assert any(not np.array_equal(a, b) for a, b in zip(before, after, strict=True))
     with pytest.raises(ValueError, match="another trainer config"):
         load_state(tmp_path / "checkpoint.eqx", world, PPOConfig(n_envs=2, rollout_steps=4))
+    # A fresh run may start from a file's actor-critic (of the same width), fresh otherwise.
+    start = dataclasses.replace(cfg, init_policy=str(tmp_path / "checkpoint.eqx"), seed=1)
+    tuned = init_state(world, start)
+    for a, b in zip(jax.tree.leaves(tuned.net), jax.tree.leaves(state.net), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(tuned.env_steps) == 0 and int(tuned.updates) == 0
+    with pytest.raises(ValueError, match="hidden width"):
+        init_state(world, dataclasses.replace(start, hidden_width=4))
+    with pytest.raises(ValueError, match="robot_radius"):
+        init_state(dataclasses.replace(world, robot_radius=0.05), start)
     with pytest.raises(ValueError, match="different setting"):
         load_state(
             tmp_path / "checkpoint.eqx", dataclasses.replace(world, observed_neighbours=3), cfg

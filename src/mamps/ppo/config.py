@@ -71,6 +71,9 @@ class PPOConfig:
     """Held-out episodes per evaluation."""
     checkpoint_minutes: float = 2.0
     """Wall-clock minutes between resumable checkpoints (and one at the end)."""
+    init_policy: str | None = None
+    """A PPO policy or checkpoint file whose actor-critic a fresh run starts from (None:
+    fresh weights); its hidden width must be `hidden_width`. The optimiser starts fresh."""
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
@@ -109,6 +112,10 @@ class PPOConfig:
                 raise ValueError(f"{name}={value!r} is invalid: it must be in [0, 1].")
         if not (isinstance(self.log_std_init, int | float) and math.isfinite(self.log_std_init)):
             raise ValueError(f"log_std_init={self.log_std_init!r} must be a finite number.")
+        if self.init_policy is not None and not isinstance(self.init_policy, str):
+            raise ValueError(
+                f"init_policy={self.init_policy!r} is invalid: it must be a file path or None."
+            )
         if self.shield not in PPO_SHIELDS:
             raise ValueError(
                 f"shield={self.shield!r} is invalid: choose one of {', '.join(PPO_SHIELDS)}."

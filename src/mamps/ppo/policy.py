@@ -69,6 +69,7 @@ def load_net(path: Path) -> tuple[ActorCritic, CarWorld]:
     path = Path(path)
     header, data = read(path)
     world, cfg = header.world_config(), PPOConfig(**header.train)
+    cfg = dataclasses.replace(cfg, init_policy=None)  # the shapes only: not the start's file
     state_like = eqx.filter_eval_shape(init_state, world, cfg)
     if header.kind == "policy":
         return ckpt.load(path, state_like.net, header, data), world

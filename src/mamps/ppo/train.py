@@ -7,6 +7,7 @@ batch: a world of N cars gives N samples per step, all for the same shared actor
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -66,6 +67,11 @@ class _Sample(eqx.Module):
     done: Array
 
 
+def start_worlds(state: TrainState) -> _Worlds:
+    """The worlds and episode tallies of `state`, where its next collection starts."""
+    return _Worlds(envs=state.envs, reached=state.reached, returns=state.returns)
+
+
 def check_world(world: CarWorld, cfg: PPOConfig) -> None:
     """Refuse a world the trainer cannot use, before anything compiles."""
     if world.observation != "local":
@@ -94,6 +100,8 @@ def init_state(world: CarWorld, cfg: PPOConfig) -> TrainState:
     key = jax.random.PRNGKey(cfg.seed)
     k_net, k_envs, k_next = jax.random.split(key, 3)
     net = ActorCritic(world, cfg.hidden_width, cfg.log_std_init, k_net)
+    if cfg.init_policy is not None:
+        net = _initial_net(world, net, cfg.init_policy)
     envs = jax.vmap(world.reset)(jax.random.split(k_envs, cfg.n_envs))
     shape = (cfg.n_envs, world.n_agents)
     return TrainState(
@@ -108,15 +116,15 @@ def init_state(world: CarWorld, cfg: PPOConfig) -> TrainState:
     )
 
 
-def make_iteration(
-    world: CarWorld, cfg: PPOConfig
-) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
-    """`iteration(state) -> (state, metrics)`: collect `rollout_steps`, then update, jitted."""
+Collect = Callable[[ActorCritic, _Worlds, Array], tuple[_Worlds, _Sample, Any]]
+"""`collect(net, worlds, key) -> (worlds, samples (T, E, N), tallies (T,))`: the rollout."""
+
+
+def make_collect(world: CarWorld, cfg: PPOConfig) -> Collect:
+    """The shielded rollout of one iteration: `rollout_steps` steps of `n_envs` worlds."""
     from mamps.shield import make_shield
 
-    check_world(world, cfg)
     shield = make_shield(world, None if cfg.shield == "none" else cfg.shield)
-    opt = optimiser(cfg)
     n_cars = world.n_agents
 
     def step(state: _Worlds, net: ActorCritic, key: Array) -> tuple[_Worlds, Any]:
@@ -168,6 +176,26 @@ def make_iteration(
         )
         return worlds, (sample, tally)
 
+    def collect(net: ActorCritic, start: _Worlds, key: Array) -> tuple[_Worlds, _Sample, Any]:
+        def body(w: _Worlds, k: Array) -> tuple[_Worlds, Any]:
+            return step(w, net, k)
+
+        worlds, (samples, tally) = jax.lax.scan(
+            body, start, jax.random.split(key, cfg.rollout_steps)
+        )
+        return worlds, samples, tally
+
+    return collect
+
+
+Update = Callable[[ActorCritic, Any, _Sample, Array, Array], tuple[ActorCritic, Any, Array, Array]]
+"""`update(net, opt_state, samples, last_value, key) -> (net, opt_state, pg, vl)`."""
+
+
+def make_update(cfg: PPOConfig) -> Update:
+    """GAE over one rollout, then `epochs` x `minibatches` clipped-objective Adam steps."""
+    opt = optimiser(cfg)
+
     def loss_fn(net: ActorCritic, batch: tuple[Array, ...]) -> tuple[Array, tuple[Array, Array]]:
         obs, unit, old_log_prob, advantages, targets = batch
         mean = jax.vmap(net.mean)(obs)
@@ -178,26 +206,8 @@ def make_iteration(
         return pg + cfg.vf_coef * vl - cfg.ent_coef * entropy, (pg, vl)
 
     def update(
-        carry: tuple[ActorCritic, Any], batch: tuple[Array, ...]
-    ) -> tuple[tuple[ActorCritic, Any], tuple[Array, Array]]:
-        net, opt_state = carry
-        (_, (pg, vl)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(net, batch)
-        updates, opt_state = opt.update(grads, opt_state, eqx.filter(net, eqx.is_array))
-        return (eqx.apply_updates(net, updates), opt_state), (pg, vl)
-
-    def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
-        key, k_roll, k_epochs = jax.random.split(state.key, 3)
-        net = state.net
-
-        def body(w: _Worlds, k: Array) -> tuple[_Worlds, Any]:
-            return step(w, net, k)
-
-        start = _Worlds(envs=state.envs, reached=state.reached, returns=state.returns)
-        worlds, (samples, tally) = jax.lax.scan(
-            body, start, jax.random.split(k_roll, cfg.rollout_steps)
-        )
-        last_obs = jax.vmap(world.observe)(worlds.envs)
-        last_value = jax.vmap(jax.vmap(net.value))(last_obs)
+        net: ActorCritic, opt_state: Any, samples: _Sample, last_value: Array, key: Array
+    ) -> tuple[ActorCritic, Any, Array, Array]:
         advantages, targets = losses.gae(
             samples.reward, samples.value, samples.done, last_value, cfg.gamma, cfg.gae_lambda
         )
@@ -206,29 +216,40 @@ def make_iteration(
             for a in (samples.obs, samples.unit, samples.log_prob, advantages, targets)
         )
         size = flat[0].shape[0]
-
-        def epoch(carry: tuple[ActorCritic, Any], k: Array) -> tuple[Any, tuple[Array, Array]]:
-            order = jax.random.permutation(k, size).reshape(cfg.minibatches, -1)
-            batches = tuple(a[order] for a in flat)
-            params, static = eqx.partition(carry[0], eqx.is_array)
-
-            def update_arrays(c: tuple[Any, Any], b: tuple[Array, ...]) -> tuple[Any, Any]:
-                (new, opt_state), out = update((eqx.combine(c[0], static), c[1]), b)
-                return (eqx.filter(new, eqx.is_array), opt_state), out
-
-            (params, opt_state), out = jax.lax.scan(update_arrays, (params, carry[1]), batches)
-            return (eqx.combine(params, static), opt_state), out
-
         params, static = eqx.partition(net, eqx.is_array)
 
-        def epoch_arrays(carry: tuple[Any, Any], k: Array) -> tuple[Any, tuple[Array, Array]]:
-            (new, opt_state), out = epoch((eqx.combine(carry[0], static), carry[1]), k)
-            return (eqx.filter(new, eqx.is_array), opt_state), out
+        def minibatch(c: tuple[Any, Any], batch: tuple[Array, ...]) -> tuple[Any, Any]:
+            (_, (pg, vl)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(
+                eqx.combine(c[0], static), batch
+            )
+            updates, opt_state = opt.update(grads, c[1], c[0])
+            return (eqx.apply_updates(c[0], updates), opt_state), (pg, vl)
+
+        def epoch(c: tuple[Any, Any], k: Array) -> tuple[Any, tuple[Array, Array]]:
+            order = jax.random.permutation(k, size).reshape(cfg.minibatches, -1)
+            return jax.lax.scan(minibatch, c, tuple(a[order] for a in flat))
 
         (params, opt_state), (pg, vl) = jax.lax.scan(
-            epoch_arrays, (params, state.opt_state), jax.random.split(k_epochs, cfg.epochs)
+            epoch, (params, opt_state), jax.random.split(key, cfg.epochs)
         )
-        net = eqx.combine(params, static)
+        return eqx.combine(params, static), opt_state, pg, vl
+
+    return update
+
+
+def make_iteration(
+    world: CarWorld, cfg: PPOConfig
+) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
+    """`iteration(state) -> (state, metrics)`: collect `rollout_steps`, then update, jitted."""
+    check_world(world, cfg)
+    collect, update = make_collect(world, cfg), make_update(cfg)
+
+    def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
+        key, k_roll, k_epochs = jax.random.split(state.key, 3)
+        worlds, samples, tally = collect(state.net, start_worlds(state), k_roll)
+        last_obs = jax.vmap(world.observe)(worlds.envs)
+        last_value = jax.vmap(jax.vmap(state.net.value))(last_obs)
+        net, opt_state, pg, vl = update(state.net, state.opt_state, samples, last_value, k_epochs)
         leaves = jax.tree.leaves(eqx.filter(net, eqx.is_array))
         finite = jnp.all(jnp.isfinite(pg)) & jnp.all(jnp.isfinite(vl))
         finite = finite & jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
@@ -268,6 +289,21 @@ def make_iteration(
         return state, metrics
 
     return eqx.filter_jit(iteration)
+
+
+def _initial_net(world: CarWorld, fresh: ActorCritic, path: str) -> ActorCritic:
+    """The actor-critic of the PPO file `path`, which must fit `world` and `fresh`'s shapes."""
+    from mamps.ppo.policy import load_net, observing_world
+
+    net, file_world = load_net(Path(path))
+    observing_world(file_world, world)
+    shapes = [x.shape for x in jax.tree.leaves(eqx.filter(fresh, eqx.is_array))]
+    if [x.shape for x in jax.tree.leaves(eqx.filter(net, eqx.is_array))] != shapes:
+        raise ValueError(
+            f"init_policy={path!r} holds a network of another hidden width than "
+            f"hidden_width; set hidden_width to the file's."
+        )
+    return net
 
 
 def _goal_distance(states: CarState) -> Array:
