@@ -124,7 +124,9 @@ def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
         n_agents=3, n_obstacles=2, arena_half_width=1.0, observation="local",
         observed_neighbours=2, episode_steps=6, backup_policy="planned",
     )  # fmt: skip
-    cfg = PPOConfig(n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2)
+    cfg = PPOConfig(
+        n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2, clearance_weight=0.1
+    )
     iteration = make_iteration(world, cfg)
     state, first = iteration(init_state(world, cfg))
     save_state(tmp_path / "checkpoint.eqx", world, cfg, state)
@@ -185,7 +187,10 @@ def test_bad_options_are_refused() -> None:
         init_state(CarWorld(), PPOConfig())
     with pytest.raises(ValueError, match="minibatches"):
         make_iteration(LOCAL, PPOConfig(n_envs=1, rollout_steps=1, minibatches=4))
-    for bad in ({"n_envs": 0}, {"lr": -1.0}, {"gamma": 1.5}, {"shield": "exact"}):
+    for bad in (
+        {"n_envs": 0}, {"lr": -1.0}, {"gamma": 1.5}, {"shield": "exact"},
+        {"clearance_weight": -0.1}, {"clearance_radius": 0.0}, {"init_policy": 3},
+    ):  # fmt: skip
         with pytest.raises(ValueError):
             PPOConfig(**bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no setting"):

@@ -218,6 +218,8 @@ def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
     from mamps.maddpg.checkpoint import read_header
     from mamps.maddpg.policy import shipped_policy_path
     from mamps.named import policy_file
+    from mamps.ppo.policy import is_ppo_file
+    from mamps.ppo.policy import read as ppo_read
 
     path = policy_file(policy_name)
     if path is None and policy_name in ("maddpg", "maddpg-shielded"):
@@ -225,6 +227,8 @@ def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
         path = shipped_policy_path(world.n_agents, world.n_obstacles, shielded)
     if path is None:
         return None
+    if is_ppo_file(path):
+        return str(ppo_read(path)[0].train["shield"])
     return str(read_header(path)[0].train_config().shield)
 
 
@@ -405,13 +409,14 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
     from mamps.maddpg.checkpoint import read_header
     from mamps.maddpg.policy import shipped_policy_path, shipped_world
     from mamps.named import policy_file
+    from mamps.ppo.policy import is_ppo_file
 
     try:
         path = policy_file(cmd.policy)
     except ValueError as err:
         raise ValueError(flag_message(str(err), {"policy": "--policy"})) from None
     flags = cmd.world.world_fields()
-    if path is None:
+    if path is None or is_ppo_file(path):  # a local policy runs in a world of any size
         n = 3 if cmd.agents is None else cmd.agents
         m = 3 if cmd.obstacles is None else cmd.obstacles
         shielded = cmd.policy == "maddpg-shielded"

@@ -63,6 +63,12 @@ class PPOConfig:
     reach_bonus: float = 1.0
     """Added (after scaling) to a car's reward on the step it first reaches its goal in an
     episode."""
+    clearance_weight: float = 0.0
+    """Weight w of the clearance term, w max(0, 1 - d / clearance_radius) subtracted from a
+    car's (scaled) reward each step, d the distance from its centre to the nearest other
+    car's or obstacle's centre after the step (0: no such term)."""
+    clearance_radius: float = 0.5
+    """The distance (m) below which the clearance term is paid."""
     total_steps: int = 1_500_000
     """Environment steps (one world's step, all its cars; summed over the worlds)."""
     eval_every: int = 250_000
@@ -92,7 +98,14 @@ class PPOConfig:
                 raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= 1.")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed={self.seed!r} is invalid: it must be an integer.")
-        for name in ("lr", "max_grad_norm", "clip_eps", "reward_scale", "checkpoint_minutes"):
+        for name in (
+            "lr",
+            "max_grad_norm",
+            "clip_eps",
+            "reward_scale",
+            "checkpoint_minutes",
+            "clearance_radius",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} is invalid: it must be a finite number > 0.")
@@ -102,6 +115,7 @@ class PPOConfig:
             "intervention_weight",
             "progress_weight",
             "reach_bonus",
+            "clearance_weight",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):

@@ -17,6 +17,7 @@ import optax
 from jax import Array
 
 from mamps.cars import CarState, CarWorld
+from mamps.cars.task import squared_distances
 from mamps.episode import shielded_step
 from mamps.ppo import losses
 from mamps.ppo.config import PPOConfig
@@ -146,6 +147,9 @@ def make_collect(world: CarWorld, cfg: PPOConfig) -> Collect:
             + cfg.progress_weight * progress
             + cfg.reach_bonus * first
         )
+        if cfg.clearance_weight > 0:
+            near = jnp.maximum(0.0, 1.0 - jax.vmap(_nearest_distance)(nxt) / cfg.clearance_radius)
+            reward = reward - cfg.clearance_weight * near
         reached = state.reached | reached_now
         returns = state.returns + world_reward
         done = jax.vmap(world.truncated)(nxt)  # (E,)
@@ -304,6 +308,16 @@ def _initial_net(world: CarWorld, fresh: ActorCritic, path: str) -> ActorCritic:
             f"hidden_width; set hidden_width to the file's."
         )
     return net
+
+
+def _nearest_distance(state: CarState) -> Array:
+    """(N,) each car's distance to the nearest other car's or obstacle's centre."""
+    cars = squared_distances(state.positions, state.positions)
+    cars = jnp.where(jnp.eye(cars.shape[0], dtype=bool), jnp.inf, cars)
+    d_sq = jnp.min(cars, axis=1)
+    if state.obstacles.shape[0]:
+        d_sq = jnp.minimum(d_sq, jnp.min(squared_distances(state.positions, state.obstacles), 1))
+    return jnp.sqrt(d_sq)
 
 
 def _goal_distance(states: CarState) -> Array:
