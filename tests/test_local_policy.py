@@ -235,6 +235,9 @@ def test_train_command_runs_and_resumes(tmp_path, capsys) -> None:
     config.write_text(json.dumps({**small, "total_steps": 16, "eval_episodes": 2}))
     main([*args, "--resume"])
     assert "trained 16 env steps" in capsys.readouterr().out
+    main(["evaluate", "--policy", str(out / "policy.eqx"), "--agents", "4", "--obstacles", "1",
+          "--episode-steps", "6", "--episodes", "2", "--methods", "mamps"])  # fmt: skip
+    assert "mamps" in capsys.readouterr().out  # a PPO file evaluates at any N
     policy = make_policy(str(out), CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5))
     assert policy(CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5).reset(
         jax.random.key(0)), jax.random.key(0)).shape == (5, 2)  # fmt: skip
