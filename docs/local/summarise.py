@@ -48,6 +48,8 @@ def main() -> None:
     for n in (64, 256, 1024):
         for path in (
             HERE / f"local_n{n}.json",
+            HERE / f"local_n{n}_e1.json",
+            HERE / f"goal_n{n}_e1.json",
             SCALE / f"goal_n{n}_planned.json",
         ):
             for row in rows(path):
