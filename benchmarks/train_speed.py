@@ -2,7 +2,9 @@
 preset) and of batched evaluation episodes (unshielded and under MAMPS).
 
 Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --iters 20]
-       .venv/bin/python benchmarks/train_speed.py --local [--iters 5]
+       .venv/bin/python benchmarks/train_speed.py --local [--iters 5] [--shapes 64x32,256x8]
+       .venv/bin/python benchmarks/train_speed.py --profile [--backups brake,planned]
+           [--shapes 64x32,256x8]
 
 `--local` compares the trainers of docs/local_policy.md instead: the PPO trainer of the
 shared local actor (the shipped `local` policy's configuration) and MADDPG's default preset
@@ -10,7 +12,11 @@ shared local actor (the shipped `local` policy's configuration) and MADDPG's def
 in the world of 8 cars and 8 obstacles at the 4A4O density (arena half-width sqrt(8)/2),
 and prints their ratio; then the shielded goal-policy episodes alone in that world, as many
 worlds and steps as a PPO iteration collects (what any trainer under this shield can reach).
-An env step is one step of one world, all its cars.
+`--shapes` adds the PPO iteration at other rollout shapes (worlds x steps). An env step is
+one step of one world, all its cars.
+
+`--profile` times the parts of a PPO iteration (the collection without and under MAMPS,
+the update) with the shipped actor, per backup and rollout shape (docs/local_policy.md).
 
 The first line says which JAX CPU dispatch the timings ran under: synchronous (the default
 of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's default).
@@ -66,8 +72,12 @@ def timed(iteration, state, iters: int) -> tuple[float, object]:  # noqa: ANN001
     return time.perf_counter() - t0, state
 
 
-def measure_local(iters: int) -> None:
-    """Env steps/s of PPO (the shipped `local` config) and MADDPG under MAMPS at 8A8O."""
+def measure_local(iters: int, shapes: list[tuple[int, int]]) -> None:
+    """Env steps/s of PPO (the shipped `local` config) and MADDPG under MAMPS at 8A8O.
+
+    `shapes` (worlds x steps) other than the shipped one time the same PPO config with
+    another rollout shape (the same update per env step).
+    """
     from mamps.ppo import PPOConfig
     from mamps.ppo import train as ppo_train
 
@@ -77,22 +87,24 @@ def measure_local(iters: int) -> None:
     shipped = Path(mamps.__file__).parent / "policies" / "local" / "config.json"
     ppo_cfg = PPOConfig(**json.loads(shipped.read_text())["train"])
     local = CarWorld(**{**base.__dict__, "observation": "local"})
-    ppo_s, _ = timed(
-        ppo_train.make_iteration(local, ppo_cfg), ppo_train.init_state(local, ppo_cfg), iters
-    )
-    ppo_rate = iters * ppo_cfg.steps_per_iter / ppo_s
+    rates = []
+    for n_envs, steps in [(ppo_cfg.n_envs, ppo_cfg.rollout_steps), *shapes]:
+        c = dataclasses.replace(ppo_cfg, n_envs=n_envs, rollout_steps=steps)
+        ppo_s, _ = timed(ppo_train.make_iteration(local, c), ppo_train.init_state(local, c), iters)
+        rates.append((c, iters * c.steps_per_iter / ppo_s))
     cfg = preset("default", base.n_agents, warmup_steps=0, shield="mamps")
     maddpg_s, _ = timed(make_iteration(base, cfg), init_state(base, cfg), iters)
     maddpg_rate = iters * cfg.steps_per_iter / maddpg_s
-    print(
-        f"ppo local 8A8O mamps (planned): {ppo_rate:8.0f} env-steps/s "
-        f"({ppo_cfg.n_envs} worlds x {ppo_cfg.rollout_steps} steps, {ppo_cfg.epochs} epochs)"
-    )
+    for c, rate in rates:
+        print(
+            f"ppo local 8A8O mamps (planned): {rate:8.0f} env-steps/s "
+            f"({c.n_envs} worlds x {c.rollout_steps} steps, {c.epochs} epochs); "
+            f"ratio ppo / maddpg: {rate / maddpg_rate:.1f}"
+        )
     print(
         f"maddpg default 8A8O mamps (planned): {maddpg_rate:8.0f} env-steps/s "
         f"({cfg.n_envs} worlds x {cfg.rollout_steps} steps, {cfg.updates_per_iter} updates)"
     )
-    print(f"ratio ppo / maddpg: {ppo_rate / maddpg_rate:.1f}")
     # The ceiling of any trainer collecting under this shield: its episodes alone.
     measure_evaluation(dataclasses.replace(base, episode_steps=ppo_cfg.rollout_steps), "mamps",
                        ppo_cfg.n_envs, 3)  # fmt: skip
@@ -180,7 +192,9 @@ def main() -> None:
     parser.add_argument("--local", action="store_true", help="PPO (local) against MADDPG")
     parser.add_argument("--profile", action="store_true", help="the PPO iteration's parts")
     parser.add_argument("--backups", default="brake,swerve,planned", help="for --profile")
-    parser.add_argument("--shapes", default="64x32", help="worlds x steps for --profile")
+    parser.add_argument(
+        "--shapes", default="64x32", help="worlds x steps for --profile (and more for --local)"
+    )
     args = parser.parse_args()
     mamps.configure_cpu()
     dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
@@ -190,7 +204,8 @@ def main() -> None:
         profile_local(args.iters, args.backups.split(","), shapes)  # type: ignore[arg-type]
         return
     if args.local:
-        measure_local(args.iters)
+        extra = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
+        measure_local(args.iters, [s for s in extra if s != (64, 32)])  # type: ignore[misc]
         return
     world = CarWorld(n_agents=args.agents, n_obstacles=args.obstacles)
     for name in ("default", "paper"):
