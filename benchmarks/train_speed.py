@@ -62,7 +62,11 @@ def measure(name: str, world: CarWorld, iters: int) -> None:
 
 
 def timed(iteration, state, iters: int) -> tuple[float, object]:  # noqa: ANN001
-    """Seconds of `iters` iterations after one compiling call, and the final state."""
+    """Seconds of `iters` iterations after one compiling call, and the final state.
+
+    The iterations start from fresh worlds: the first steps of their episodes, where a
+    shield's checks are the cheapest (`--profile` covers whole episodes).
+    """
     state, _ = iteration(state)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
@@ -110,7 +114,9 @@ def measure_local(iters: int, shapes: list[tuple[int, int]]) -> None:
                        ppo_cfg.n_envs, 3)  # fmt: skip
 
 
-def profile_local(iters: int, backups: list[str], shapes: list[tuple[int, int]]) -> None:
+def profile_local(
+    iters: int, backups: list[str], shapes: list[tuple[int, int]], first: bool = False
+) -> None:
     """Seconds per env step of a PPO iteration's parts at 8A8O, with the shipped actor.
 
     For each backup and (worlds x steps): the collection without a shield (observe, actor,
@@ -134,12 +140,14 @@ def profile_local(iters: int, backups: list[str], shapes: list[tuple[int, int]])
             state = ppo_train.init_state(world, cfg)
             start = ppo_train.start_worlds(state)
             row = []
+            # the worlds start and end together; `first`: one rollout from fresh worlds only
+            calls = 1 if first else -(-world.episode_steps // steps)
             for shield in ("none", "mamps"):
                 collect = eqx.filter_jit(
                     ppo_train.make_collect(world, dataclasses.replace(cfg, shield=shield))
                 )
-                s, _ = _best(collect, (net, start, state.key), iters)
-                row.append(s)
+                s, _ = _best(_episode(collect, calls), (net, start, state.key), iters)
+                row.append(s / calls)
             _, samples, _ = collect(net, start, state.key)
             last = jax.numpy.zeros(samples.value.shape[1:])
             update = eqx.filter_jit(ppo_train.make_update(cfg))
@@ -151,6 +159,18 @@ def profile_local(iters: int, backups: list[str], shapes: list[tuple[int, int]])
                 f"under mamps {1e3 * row[1] / n:7.3f}, update {1e3 * u / n:7.3f}; "
                 f"iteration ~{n / (row[1] + u):6.0f} env-steps/s"
             )
+
+
+def _episode(collect, calls: int):  # noqa: ANN001, ANN202
+    """`collect` chained `calls` times from the same worlds: a whole episode of the worlds,
+    whose shield costs depend on the phase of the episode (all the worlds share it)."""
+
+    def run(net, worlds, key):  # noqa: ANN001, ANN202
+        for k in jax.random.split(key, calls):
+            worlds, samples, _ = collect(net, worlds, k)
+        return worlds, samples
+
+    return run
 
 
 def _best(fn, args: tuple, iters: int) -> tuple[float, object]:  # noqa: ANN001
@@ -193,6 +213,9 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="the PPO iteration's parts")
     parser.add_argument("--backups", default="brake,swerve,planned", help="for --profile")
     parser.add_argument(
+        "--first-rollout", action="store_true", help="--profile: one rollout from fresh worlds"
+    )
+    parser.add_argument(
         "--shapes", default="64x32", help="worlds x steps for --profile (and more for --local)"
     )
     args = parser.parse_args()
@@ -201,7 +224,7 @@ def main() -> None:
     print(f"# JAX CPU dispatch: {dispatch}")
     if args.profile:
         shapes = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
-        profile_local(args.iters, args.backups.split(","), shapes)  # type: ignore[arg-type]
+        profile_local(args.iters, args.backups.split(","), shapes, args.first_rollout)  # type: ignore[arg-type]
         return
     if args.local:
         extra = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
