@@ -2,7 +2,9 @@
 preset) and of batched evaluation episodes (unshielded and under MAMPS).
 
 Usage: .venv/bin/python benchmarks/train_speed.py [--agents 3 --obstacles 3 --iters 20]
-       .venv/bin/python benchmarks/train_speed.py --local [--iters 5]
+       .venv/bin/python benchmarks/train_speed.py --local [--iters 5] [--shapes 64x32,256x8]
+       .venv/bin/python benchmarks/train_speed.py --profile [--backups brake,planned]
+           [--shapes 64x32,256x8]
 
 `--local` compares the trainers of docs/local_policy.md instead: the PPO trainer of the
 shared local actor (the shipped `local` policy's configuration) and MADDPG's default preset
@@ -10,7 +12,11 @@ shared local actor (the shipped `local` policy's configuration) and MADDPG's def
 in the world of 8 cars and 8 obstacles at the 4A4O density (arena half-width sqrt(8)/2),
 and prints their ratio; then the shielded goal-policy episodes alone in that world, as many
 worlds and steps as a PPO iteration collects (what any trainer under this shield can reach).
-An env step is one step of one world, all its cars.
+`--shapes` adds the PPO iteration at other rollout shapes (worlds x steps). An env step is
+one step of one world, all its cars.
+
+`--profile` times the parts of a PPO iteration (the collection without and under MAMPS,
+the update) with the shipped actor, per backup and rollout shape (docs/local_policy.md).
 
 The first line says which JAX CPU dispatch the timings ran under: synchronous (the default
 of `mamps.configure_cpu()`) or asynchronous (`MAMPS_ASYNC_DISPATCH=1`, JAX's default).
@@ -25,6 +31,7 @@ import math
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 
 import mamps
@@ -55,7 +62,11 @@ def measure(name: str, world: CarWorld, iters: int) -> None:
 
 
 def timed(iteration, state, iters: int) -> tuple[float, object]:  # noqa: ANN001
-    """Seconds of `iters` iterations after one compiling call, and the final state."""
+    """Seconds of `iters` iterations after one compiling call, and the final state.
+
+    The iterations start from fresh worlds: the first steps of their episodes, where a
+    shield's checks are the cheapest (`--profile` covers whole episodes).
+    """
     state, _ = iteration(state)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
@@ -65,8 +76,12 @@ def timed(iteration, state, iters: int) -> tuple[float, object]:  # noqa: ANN001
     return time.perf_counter() - t0, state
 
 
-def measure_local(iters: int) -> None:
-    """Env steps/s of PPO (the shipped `local` config) and MADDPG under MAMPS at 8A8O."""
+def measure_local(iters: int, shapes: list[tuple[int, int]]) -> None:
+    """Env steps/s of PPO (the shipped `local` config) and MADDPG under MAMPS at 8A8O.
+
+    `shapes` (worlds x steps) other than the shipped one time the same PPO config with
+    another rollout shape (the same update per env step).
+    """
     from mamps.ppo import PPOConfig
     from mamps.ppo import train as ppo_train
 
@@ -76,25 +91,97 @@ def measure_local(iters: int) -> None:
     shipped = Path(mamps.__file__).parent / "policies" / "local" / "config.json"
     ppo_cfg = PPOConfig(**json.loads(shipped.read_text())["train"])
     local = CarWorld(**{**base.__dict__, "observation": "local"})
-    ppo_s, _ = timed(
-        ppo_train.make_iteration(local, ppo_cfg), ppo_train.init_state(local, ppo_cfg), iters
-    )
-    ppo_rate = iters * ppo_cfg.steps_per_iter / ppo_s
+    rates = []
+    for n_envs, steps in [(ppo_cfg.n_envs, ppo_cfg.rollout_steps), *shapes]:
+        c = dataclasses.replace(ppo_cfg, n_envs=n_envs, rollout_steps=steps)
+        ppo_s, _ = timed(ppo_train.make_iteration(local, c), ppo_train.init_state(local, c), iters)
+        rates.append((c, iters * c.steps_per_iter / ppo_s))
     cfg = preset("default", base.n_agents, warmup_steps=0, shield="mamps")
     maddpg_s, _ = timed(make_iteration(base, cfg), init_state(base, cfg), iters)
     maddpg_rate = iters * cfg.steps_per_iter / maddpg_s
-    print(
-        f"ppo local 8A8O mamps (planned): {ppo_rate:8.0f} env-steps/s "
-        f"({ppo_cfg.n_envs} worlds x {ppo_cfg.rollout_steps} steps, {ppo_cfg.epochs} epochs)"
-    )
+    for c, rate in rates:
+        print(
+            f"ppo local 8A8O mamps (planned): {rate:8.0f} env-steps/s "
+            f"({c.n_envs} worlds x {c.rollout_steps} steps, {c.epochs} epochs); "
+            f"ratio ppo / maddpg: {rate / maddpg_rate:.1f}"
+        )
     print(
         f"maddpg default 8A8O mamps (planned): {maddpg_rate:8.0f} env-steps/s "
         f"({cfg.n_envs} worlds x {cfg.rollout_steps} steps, {cfg.updates_per_iter} updates)"
     )
-    print(f"ratio ppo / maddpg: {ppo_rate / maddpg_rate:.1f}")
     # The ceiling of any trainer collecting under this shield: its episodes alone.
     measure_evaluation(dataclasses.replace(base, episode_steps=ppo_cfg.rollout_steps), "mamps",
                        ppo_cfg.n_envs, 3)  # fmt: skip
+
+
+def profile_local(
+    iters: int, backups: list[str], shapes: list[tuple[int, int]], first: bool = False
+) -> None:
+    """Seconds per env step of a PPO iteration's parts at 8A8O, with the shipped actor.
+
+    For each backup and (worlds x steps): the collection without a shield (observe, actor,
+    world step), the collection under MAMPS, and the update alone (GAE, epochs of
+    minibatches) on the shielded collection's samples.
+    """
+    from mamps.ppo import PPOConfig
+    from mamps.ppo import train as ppo_train
+    from mamps.ppo.policy import load_net, shipped_local_path
+
+    shipped = Path(mamps.__file__).parent / "policies" / "local" / "config.json"
+    base_cfg = PPOConfig(**json.loads(shipped.read_text())["train"])
+    net = load_net(shipped_local_path())[0]
+    for backup in backups:
+        world = CarWorld(
+            n_agents=8, n_obstacles=8, arena_half_width=math.sqrt(8) / 2, backup_policy=backup,
+            observation="local", episode_steps=424,
+        )  # fmt: skip
+        for n_envs, steps in shapes:
+            cfg = dataclasses.replace(base_cfg, n_envs=n_envs, rollout_steps=steps)
+            state = ppo_train.init_state(world, cfg)
+            start = ppo_train.start_worlds(state)
+            row = []
+            # the worlds start and end together; `first`: one rollout from fresh worlds only
+            calls = 1 if first else -(-world.episode_steps // steps)
+            for shield in ("none", "mamps"):
+                collect = eqx.filter_jit(
+                    ppo_train.make_collect(world, dataclasses.replace(cfg, shield=shield))
+                )
+                s, _ = _best(_episode(collect, calls), (net, start, state.key), iters)
+                row.append(s / calls)
+            _, samples, _ = collect(net, start, state.key)
+            last = jax.numpy.zeros(samples.value.shape[1:])
+            update = eqx.filter_jit(ppo_train.make_update(cfg))
+            u, _ = _best(update, (net, state.opt_state, samples, last, state.key), iters)
+            n = cfg.steps_per_iter
+            print(
+                f"profile {backup:7s} {n_envs:4d} worlds x {steps:4d} steps: "
+                f"collect unshielded {1e3 * row[0] / n:7.3f} ms/env-step, "
+                f"under mamps {1e3 * row[1] / n:7.3f}, update {1e3 * u / n:7.3f}; "
+                f"iteration ~{n / (row[1] + u):6.0f} env-steps/s"
+            )
+
+
+def _episode(collect, calls: int):  # noqa: ANN001, ANN202
+    """`collect` chained `calls` times from the same worlds: a whole episode of the worlds,
+    whose shield costs depend on the phase of the episode (all the worlds share it)."""
+
+    def run(net, worlds, key):  # noqa: ANN001, ANN202
+        for k in jax.random.split(key, calls):
+            worlds, samples, _ = collect(net, worlds, k)
+        return worlds, samples
+
+    return run
+
+
+def _best(fn, args: tuple, iters: int) -> tuple[float, object]:  # noqa: ANN001
+    """Best wall seconds of `iters` calls `fn(*args)` after one compiling call, and the result."""
+    out = jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, out
 
 
 def measure_evaluation(world: CarWorld, method: str, episodes: int, repeats: int) -> None:
@@ -123,12 +210,25 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--repeats", type=int, default=3, help="timed evaluation runs")
     parser.add_argument("--local", action="store_true", help="PPO (local) against MADDPG")
+    parser.add_argument("--profile", action="store_true", help="the PPO iteration's parts")
+    parser.add_argument("--backups", default="brake,swerve,planned", help="for --profile")
+    parser.add_argument(
+        "--first-rollout", action="store_true", help="--profile: one rollout from fresh worlds"
+    )
+    parser.add_argument(
+        "--shapes", default="64x32", help="worlds x steps for --profile (and more for --local)"
+    )
     args = parser.parse_args()
     mamps.configure_cpu()
     dispatch = "async" if jax.config.values["jax_cpu_enable_async_dispatch"] else "synchronous"
     print(f"# JAX CPU dispatch: {dispatch}")
+    if args.profile:
+        shapes = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
+        profile_local(args.iters, args.backups.split(","), shapes, args.first_rollout)  # type: ignore[arg-type]
+        return
     if args.local:
-        measure_local(args.iters)
+        extra = [tuple(int(x) for x in s.split("x")) for s in args.shapes.split(",")]
+        measure_local(args.iters, [s for s in extra if s != (64, 32)])  # type: ignore[misc]
         return
     world = CarWorld(n_agents=args.agents, n_obstacles=args.obstacles)
     for name in ("default", "paper"):

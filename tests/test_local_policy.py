@@ -69,6 +69,7 @@ def test_hand_computed_scene() -> None:
     np.testing.assert_allclose(obs, [want0, want1, want2], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_same_size_at_every_n() -> None:
     for n in (1, 3, 64):
         world = CarWorld(
@@ -105,6 +106,7 @@ def test_permutation_equivariant_and_masked() -> None:
             np.testing.assert_allclose(seen, d[:inside], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_actor_is_invariant_to_slot_order() -> None:
     net = ActorCritic(LOCAL, 16, -0.5, jax.random.key(1))
     obs = LOCAL.observe(moving_state(LOCAL, 4))
@@ -119,13 +121,16 @@ def test_actor_is_invariant_to_slot_order() -> None:
     np.testing.assert_allclose(values(shuffled), values(obs), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ppo_trainer")
 def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
     world = CarWorld(
         n_agents=3, n_obstacles=2, arena_half_width=1.0, observation="local",
         observed_neighbours=2, episode_steps=6, backup_policy="planned",
     )  # fmt: skip
-    cfg = PPOConfig(n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2)
+    cfg = PPOConfig(
+        n_envs=2, rollout_steps=4, minibatches=2, hidden_width=8, epochs=2, clearance_weight=0.1
+    )
     iteration = make_iteration(world, cfg)
     state, first = iteration(init_state(world, cfg))
     save_state(tmp_path / "checkpoint.eqx", trainer(world, cfg), world, state)
@@ -141,12 +146,27 @@ def test_trainer_resumes_bit_for_bit(tmp_path) -> None:
     with pytest.raises(ValueError, match="another trainer config"):
         other = PPOConfig(n_envs=2, rollout_steps=4)
         load_state(tmp_path / "checkpoint.eqx", trainer(world, other), world)
+    # A fresh run may start from a file's actor-critic (of the same width), fresh otherwise.
+    start = dataclasses.replace(cfg, init_policy=str(tmp_path / "checkpoint.eqx"), seed=1)
+    tuned = init_state(world, start)
+    for a, b in zip(jax.tree.leaves(tuned.net), jax.tree.leaves(state.net), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(tuned.env_steps) == 0 and int(tuned.updates) == 0
+    with pytest.raises(ValueError, match="hidden width"):
+        init_state(world, dataclasses.replace(start, hidden_width=4))
+    with pytest.raises(ValueError, match="robot_radius"):
+        init_state(dataclasses.replace(world, robot_radius=0.05), start)
     with pytest.raises(ValueError, match="different setting"):
         wider = dataclasses.replace(world, observed_neighbours=3)
         load_state(tmp_path / "checkpoint.eqx", trainer(wider, cfg), wider)
+    # a run started from a file resumes without it (its checkpoint holds the whole state)
+    resumable = save_state(tmp_path / "tuned.eqx", trainer(world, start), world, tuned)
+    (tmp_path / "checkpoint.eqx").unlink()
+    again = load_state(resumable, trainer(world, start), world)
+    assert int(again.env_steps) == 0 and int(again.updates) == 0
 
 
-@pytest.mark.parametrize("n", [3, 64])
+@pytest.mark.parametrize("n", [3, pytest.param(64, marks=pytest.mark.slow)])
 def test_shipped_local_policy_runs_at_any_n(n: int) -> None:
     actor = mamps.load_policy("local")
     world = CarWorld(
@@ -176,7 +196,10 @@ def test_bad_options_are_refused() -> None:
         init_state(CarWorld(), PPOConfig())
     with pytest.raises(ValueError, match="minibatches"):
         make_iteration(LOCAL, PPOConfig(n_envs=1, rollout_steps=1, minibatches=4))
-    for bad in ({"n_envs": 0}, {"lr": -1.0}, {"gamma": 1.5}, {"shield": "exact"}):
+    for bad in (
+        {"n_envs": 0}, {"lr": -1.0}, {"gamma": 1.5}, {"shield": "exact"},
+        {"clearance_weight": -0.1}, {"clearance_radius": 0.0}, {"init_policy": 3},
+    ):  # fmt: skip
         with pytest.raises(ValueError):
             PPOConfig(**bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no setting"):
@@ -221,6 +244,9 @@ def test_train_command_runs_and_resumes(tmp_path, capsys) -> None:
     config.write_text(json.dumps({**small, "total_steps": 16, "eval_episodes": 2}))
     main([*args, "--resume"])
     assert "trained 16 env steps" in capsys.readouterr().out
+    main(["evaluate", "--policy", str(out / "policy.eqx"), "--agents", "4", "--obstacles", "1",
+          "--episode-steps", "6", "--episodes", "2", "--methods", "mamps"])  # fmt: skip
+    assert "mamps" in capsys.readouterr().out  # a PPO file evaluates at any N
     policy = make_policy(str(out), CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5))
     assert policy(CarWorld(n_agents=5, n_obstacles=1, arena_half_width=1.5).reset(
         jax.random.key(0)), jax.random.key(0)).shape == (5, 2)  # fmt: skip

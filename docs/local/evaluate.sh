@@ -34,4 +34,8 @@ if [[ $part == scale || $part == all ]]; then
       --episode-steps "$steps" --policy local --methods "$methods" --episodes "$episodes" \
       --backup planned --json "$OUT/local_n${n}${suffix}.json" --force
   done
+  # the goal policy on the local policy's one start state at 1,024 (paired with its row)
+  $MAMPS evaluate --agents 1024 --obstacles 1024 --arena-half-width 16.0 --episode-steps 4800 \
+    --policy goal --methods mamps --episodes 1 --backup planned \
+    --json "$OUT/goal_n1024_e1.json" --force
 fi

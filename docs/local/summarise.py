@@ -49,6 +49,7 @@ def main() -> None:
         for path in (
             HERE / f"local_n{n}.json",
             HERE / f"local_n{n}_e1.json",
+            HERE / f"goal_n{n}_e1.json",
             SCALE / f"goal_n{n}_planned.json",
         ):
             for row in rows(path):

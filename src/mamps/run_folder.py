@@ -95,6 +95,9 @@ class Trainer(Generic[S]):
     """Seconds between resumable checkpoints (None: by steps only)."""
     title: str = ""
     """The curve's title."""
+    template: Callable[[], S] | None = None
+    """A state of the resumable structure, for loading a checkpoint (None: `init`; a
+    trainer whose `init` reads files passes one that does not)."""
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -221,7 +224,7 @@ def load_state(path: Path, trainer: Trainer[S], world: CarWorld) -> S:
         raise ValueError(
             f"checkpoint {path} was written with another trainer config: " + "; ".join(diff)
         )
-    return ckpt.load(path, eqx.filter_eval_shape(trainer.init), head, data)
+    return ckpt.load(path, eqx.filter_eval_shape(trainer.template or trainer.init), head, data)
 
 
 def cell(column: str, value: float) -> str:

@@ -72,6 +72,12 @@ class PPOConfig:
     reach_bonus: float = 1.0
     """Added (after scaling) to a car's reward on the step it first reaches its goal in an
     episode."""
+    clearance_weight: float = 0.0
+    """Weight w of the clearance term, w max(0, 1 - d / clearance_radius) subtracted from a
+    car's (scaled) reward each step, d the distance from its centre to the nearest other
+    car's or obstacle's centre after the step (0: no such term)."""
+    clearance_radius: float = 0.5
+    """The distance (m) below which the clearance term is paid."""
     total_steps: int = 1_500_000
     """Environment steps (one world's step, all its cars; summed over the worlds)."""
     eval_every: int = 250_000
@@ -80,6 +86,9 @@ class PPOConfig:
     """Held-out episodes per evaluation."""
     checkpoint_minutes: float = 2.0
     """Wall-clock minutes between resumable checkpoints (and one at the end)."""
+    init_policy: str | None = None
+    """A PPO policy or checkpoint file whose actor-critic a fresh run starts from (None:
+    fresh weights); its hidden width must be `hidden_width`. The optimiser starts fresh."""
 
     def __post_init__(self) -> None:
         """Validate every field before anything is compiled."""
@@ -98,17 +107,17 @@ class PPOConfig:
         )
         seed_ok = isinstance(self.seed, int) and not isinstance(self.seed, bool)
         require(seed_ok, "seed", self.seed, "an integer")
-        positive_numbers(
-            self, ("lr", "max_grad_norm", "clip_eps", "reward_scale", "checkpoint_minutes")
-        )
-        nonnegative_numbers(
-            self, ("vf_coef", "ent_coef", "intervention_weight", "progress_weight", "reach_bonus")
-        )
+        positive = ("lr", "max_grad_norm", "clip_eps", "reward_scale", "checkpoint_minutes")
+        positive_numbers(self, (*positive, "clearance_radius"))
+        nonnegative = ("vf_coef", "ent_coef", "intervention_weight", "progress_weight")
+        nonnegative_numbers(self, (*nonnegative, "reach_bonus", "clearance_weight"))
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
             require(is_number(value) and 0 <= value <= 1, name, value, "in [0, 1]")
         finite = is_number(self.log_std_init) and math.isfinite(self.log_std_init)
         require(finite, "log_std_init", self.log_std_init, "a finite number")
+        path_ok = self.init_policy is None or isinstance(self.init_policy, str)
+        require(path_ok, "init_policy", self.init_policy, "a file path or None")
         one_of(self, "shield", PPO_SHIELDS)
 
     @property

@@ -7,6 +7,7 @@ best_policy.eqx hold the actor-critic (`mamps.ppo.policy.load_net`).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,7 @@ def trainer(world: CarWorld, cfg: PPOConfig) -> Trainer[TrainState]:
         log_every=LOG_EVERY,
         checkpoint_seconds=60 * cfg.checkpoint_minutes,
         title=f"PPO, shared local actor, {world.n_agents} agents, {world.n_obstacles} obstacles",
+        template=lambda: init_state(world, dataclasses.replace(cfg, init_policy=None)),
     )
 
 
