@@ -217,7 +217,8 @@ def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
     """The shield a trained policy was trained under ("none", "mamps", ...); None if scripted."""
     from mamps.maddpg.policy import shipped_policy_path
     from mamps.named import policy_file
-    from mamps.ppo.policy import shipped_local_path
+    from mamps.ppo import PPOConfig
+    from mamps.ppo.policy import is_ppo_file, shipped_local_path
 
     path = policy_file(policy_name)
     if path is None and policy_name in ("maddpg", "maddpg-shielded"):
@@ -227,7 +228,9 @@ def _trained_shield(policy_name: str, world: CarWorld) -> str | None:
         path = shipped_local_path()
     if path is None:
         return None
-    return str(policy_header(path).train["shield"])
+    if is_ppo_file(path):
+        return str(PPOConfig(**policy_header(path).train).shield)
+    return str(policy_header(path).train_config().shield)  # (a file may predate the field)
 
 
 def policy_header(path: Path) -> Any:
