@@ -231,7 +231,6 @@ def test_adversarial_collides_unshielded_but_not_under_mamps(adversarial_runs):
     assert by["mamps"]["backup_fraction"] > 0
 
 
-@pytest.mark.slow
 @pytest.mark.xdist_group("adversarial_runs")
 def test_paired_episodes_share_start_states(adversarial_runs):
     _, (_, _, runs) = adversarial_runs

@@ -50,7 +50,7 @@ def random_actions(world: CarWorld, count: int, seed: int = 2) -> jax.Array:
     )
 
 
-@pytest.fixture(scope="module", params=[pytest.param("cbf", marks=pytest.mark.slow), "cbf-dec"])
+@pytest.fixture(scope="module", params=["cbf", "cbf-dec"])
 def solved(request):
     """(filter, states, proposals, solutions, actions, infos, QPs) of one batch, compiled once."""
     filt = make_filter(WORLD, request.param)

@@ -169,7 +169,6 @@ def test_shielded_env_steps_as_shielded_step(shielded: Rollout) -> None:
     assert infos["certified"].all() and infos["safe"].all()  # and nobody collided
 
 
-@pytest.mark.slow
 def test_log_wrapper_sums_each_episode(unshielded: Rollout) -> None:
     r = unshielded
     done = r.dones["__all__"]  # (T, B)

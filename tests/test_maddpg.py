@@ -309,7 +309,6 @@ def _rewrite_header(src: Path, dst: Path, **changes) -> Path:
     return dst
 
 
-@pytest.mark.slow
 @pytest.mark.xdist_group(TINY_RUN)
 def test_checkpoint_for_another_setting_is_refused(tiny_run):
     out, _, cfg = tiny_run
