@@ -13,19 +13,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from crowds import crowded_states, with_agents
 from mamps import CarState, CarWorld, Shield, check_system
 from mamps.cars import F32, Backup, Brake, Committed, Swerve, _sincos
 from mamps.cars.clearances import clearances
 from mamps.geometry import pairwise
 from mamps.shield import backup_rollout
 from mamps.system import step_checks
-from memories import steering_memory
 
 
 class PlainSwerve(Swerve):
@@ -131,27 +130,6 @@ def episode_states(world: CarWorld, policy: str, every: int) -> tuple[CarState, 
     return jax.tree.map(
         lambda x: x[episodes, pick].reshape(-1, *x.shape[2:]), shielded_episodes(world)
     )
-
-
-def crowded_states(world: CarWorld, count: int, seed: int) -> tuple[CarState, jax.Array]:
-    """Resets with speeds in [0, max_speed] (a quarter at rest), any headings, wild proposals."""
-    n = world.n_agents
-    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(seed), 5)
-    states = jax.vmap(world.reset)(jax.random.split(k1, count))
-    speed = jax.random.uniform(k2, (count, n), maxval=world.max_speed)
-    speed = jnp.where(jax.random.uniform(k3, (count, n)) < 0.25, 0.0, speed)
-    heading = jax.random.uniform(k4, (count, n), minval=-np.pi, maxval=np.pi)
-    agents = states.agents.at[..., 2].set(speed).at[..., 3].set(heading)
-    states = _swap(states, agents)
-    memory = steering_memory(world, (count, n), seed)
-    if memory is not None:
-        states = eqx.tree_at(lambda s: s.steer, states, jnp.asarray(memory))
-    proposed = jax.random.uniform(k5, (count, n, 2), minval=-1.5, maxval=1.5)
-    return states, proposed
-
-
-def _swap(states: CarState, agents: jax.Array) -> CarState:
-    return eqx.tree_at(lambda s: s.agents, states, agents)
 
 
 # ----------------------------------------------------------------------------- decisions
@@ -264,7 +242,7 @@ def test_the_swerve_reduction_is_differentiable_through_the_step() -> None:
     state = jax.tree.map(lambda x: x[0], crowded_states(world, 1, seed=4)[0])
 
     def loss(agents: jax.Array) -> jax.Array:
-        s = _swap(state, agents)
+        s = with_agents(state, agents)
         return jnp.sum(world.step(s, world.backup(s)).agents)
 
     grad = jax.jit(jax.grad(loss))(state.agents)  # one program, not ~140 eager ones
@@ -410,16 +388,15 @@ def test_early_decision_is_false_for_non_finite_states_and_disturbed_worlds() ->
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backup", ["swerve", "committed", "brake"])
-def test_check_system_compares_the_fast_paths(backup: str) -> None:
-    world = CarWorld(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
-    states, _ = crowded_states(world, 200, seed=6)
-    assert check_system(world, states)["states"] == 200
-
+def test_check_system_catches_an_early_decision_that_decides_otherwise() -> None:
+    # check_system compares `recovers_within` with the full rollout on every state it is
+    # given; test_shield's check_system test passes it on every backup's world with these
+    # crowds in its batch. Here, a world whose early decision lies is refused.
     class Wrong(CarWorld):
         def recovers_within(self, state: CarState, steps: jax.Array) -> jax.Array:
             return jnp.ones(self.n_agents, bool)  # claims everyone
 
-    wrong = Wrong(n_agents=4, n_obstacles=4, backup_policy=backup)  # type: ignore[arg-type]
+    wrong = Wrong(n_agents=4, n_obstacles=4, backup_policy="brake")
+    states, _ = crowded_states(wrong, 200, seed=6)
     with pytest.raises(ValueError, match="recovers_within decides otherwise"):
         check_system(wrong, states)

@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import reference_shield as ref
+from crowds import crowded_states
 from mamps import CarState, CarWorld, scenarios, shield
 from mamps.cars import BACKUP_POLICIES, BACKUPS
 from mamps.checker import check_system
@@ -950,15 +951,19 @@ def moving_car_states(world: CarWorld, seed: int, count: int) -> CarState:
 @pytest.mark.parametrize(("safety", "backup"), modes_and_backups(extra=(("swept", "committed"),)))
 def test_check_system_passes_the_car_world(safety: str, backup: str) -> None:
     # crowded and moving (a quarter of the cars at rest, 5% at max_speed), the same crowds
-    # at rest (every car stable, most with something ahead to swerve from), and resets
-    # (one batch: check_system compiles one program per world and batch shape)
-    world = CarWorld(n_agents=4, n_obstacles=3, safety=safety, backup_policy=backup)
+    # at rest (every car stable, most with something ahead to swerve from), resets, and
+    # resets at any speed and heading, many cars doomed (one batch: check_system compiles
+    # one program per world and batch shape). check_system also compares the early
+    # decision `recovers_within` with the full rollout on each (test_fast_paths: a wrong one
+    # is caught).
+    world = CarWorld(n_agents=4, n_obstacles=4, safety=safety, backup_policy=backup)
     moving = moving_car_states(world, 3, 128)
     at_rest = eqx.tree_at(lambda s: s.agents, moving, moving.agents.at[..., 2].set(0.0))
     resets = jax.vmap(world.reset)(jax.random.split(jax.random.key(0), 32))
-    states = jax.tree.map(lambda *x: jnp.concatenate(x), moving, at_rest, resets)
+    crowded, _ = crowded_states(world, 200, seed=6)
+    states = jax.tree.map(lambda *x: jnp.concatenate(x), moving, at_rest, resets, crowded)
     assert jax.vmap(world.stable)(at_rest).all()
-    assert check_system(world, states) == {"states": 288, "agent_states": 1152}
+    assert check_system(world, states) == {"states": 488, "agent_states": 1952}
     steering = np.asarray(jax.vmap(world.backup)(at_rest)[..., 1])
     if backup != "brake":
         assert world.recovery_horizon == 242  # check_system's default horizon
