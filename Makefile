@@ -27,10 +27,11 @@ lint: install
 	$(RUFF_FORMAT) --check $(LINTED)
 	$(BIN)/mypy
 
-# Tests run in $(TEST_WORKERS) pytest-xdist processes that share one JAX compilation cache
-# (tests/conftest.py), kept in .pytest_cache between runs: a fresh clone compiles every
-# program once, a second run reuses them. `make test TEST_CACHE=` compiles afresh.
-TEST_WORKERS ?= 2
+# Tests run in $(TEST_WORKERS) pytest-xdist processes (default: one per CPU core, at most 8)
+# that share one JAX compilation cache (tests/conftest.py), kept in .pytest_cache between runs: a fresh
+# clone compiles every program once, a second run reuses them. `make test TEST_CACHE=`
+# compiles afresh.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 8 ? n : 8 )))
 TEST_CACHE ?= $(CURDIR)/.pytest_cache/jax-compilation
 PYTEST := MAMPS_TEST_JAX_CACHE=$(TEST_CACHE) $(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadgroup
 

@@ -259,3 +259,30 @@ def test_train_command_runs_and_resumes(tmp_path, capsys) -> None:
     (row,) = json.loads(row_file.read_text())["rows"]
     assert (row["agents"], row["obstacles"], row["trained_shield"]) == (5, 1, "mamps")
     assert row["pr_safe"] == 1.0
+
+
+def test_a_local_policy_file_in_another_setting_runs_in_that_settings_world() -> None:
+    # `mamps evaluate --policy FILE --agents 4 --obstacles 4` is the 4A4O world (arena and
+    # episode length the default world's, as for --policy local), not the training world's
+    # arena at 4 cars; without a size, or at its own size, the file's world as it was
+    from mamps.experiments import EvaluateCommand, _evaluation_world
+    from mamps.options import WorldFlags
+    from mamps.ppo.policy import shipped_local_path
+
+    file = str(shipped_local_path())
+    trained = shipped_local_world()
+    assert (trained.arena_half_width, trained.episode_steps) != (1.0, 300)
+    other = _evaluation_world(EvaluateCommand(policy=file, agents=4, obstacles=4))
+    named = _evaluation_world(EvaluateCommand(policy="local", agents=4, obstacles=4))
+    for world in (other, named):
+        assert (world.n_agents, world.n_obstacles) == (4, 4)
+        assert (world.arena_half_width, world.episode_steps) == (1.0, 300)
+    assert other.backup_policy == trained.backup_policy  # the rest is the file's
+    assert _evaluation_world(EvaluateCommand(policy=file)) == trained
+    same = EvaluateCommand(policy=file, agents=trained.n_agents, obstacles=trained.n_obstacles)
+    assert _evaluation_world(same) == trained
+    flagged = EvaluateCommand(
+        policy=file, agents=4, obstacles=4, world=WorldFlags(arena_half_width=1.5, episode_steps=50)
+    )
+    world = _evaluation_world(flagged)
+    assert (world.arena_half_width, world.episode_steps) == (1.5, 50)

@@ -26,6 +26,11 @@ from mamps.options import WORLD_FLAGS, WorldFlags, build_world, flag_message
 from mamps.outputs import output_files, output_folder
 from mamps.shield import METHODS as SHIELD_METHODS
 
+SETTING_SIZE = ("n_agents", "n_obstacles")
+SETTING_EXTENT = ("arena_half_width", "episode_steps")
+"""A setting's size, and what a local policy's file world takes from the default world when
+it runs in a setting of another size."""
+
 
 def _hint(default: str) -> Any:
     """`tyro.conf.arg` that shows `default` as a flag's default."""
@@ -39,7 +44,9 @@ class EvaluateCommand:
     The policy is a shipped one (maddpg: trained without a shield, the paper's recipe;
     maddpg-shielded: trained under MAMPS), a scripted one (see `mamps.baselines`), or a
     checkpoint (.eqx) or training run folder (its best_policy.eqx), evaluated in the world it
-    was trained in.
+    was trained in. A local (PPO) policy's file runs at any size: with --agents or
+    --obstacles naming another size than its training world's, the arena and the episode
+    length are the default world's (as for the named policy local) unless flagged.
     """
 
     agents: Annotated[int | None, _hint("3, or the checkpoint's")] = None
@@ -446,7 +453,12 @@ def _evaluation_world(cmd: EvaluateCommand) -> CarWorld:
     }
     if is_ppo_file(path):  # a local policy runs in a world of any size
         given = {k: v for k, v in size.items() if v is not None}
-        return build_world(dataclasses.replace(world, **given), **flags)
+        if any(given.get(k, getattr(world, k)) != getattr(world, k) for k in SETTING_SIZE):
+            # another setting: its arena and episode length are the default world's (as for
+            # the named policy "local"), not the training world's, unless flagged
+            default = CarWorld()
+            given = {**{k: getattr(default, k) for k in SETTING_EXTENT}, **given}
+        return build_world(world, **{**given, **flags})
     _check_agreement(path, world, **size)
     return build_world(world, **flags)
 
