@@ -44,9 +44,13 @@ BROAD_PHASE_MIN_AGENTS = 64
 def wide_capacity(world: CarWorld) -> int:
     """Dense rows for boxes too tall for the sweep's strips or beyond its window.
 
-    Those are fast cars and crowds; more of them than this: incomplete.
+    Those are fast cars and crowds; more of them than this: incomplete (the shield then runs
+    its dense rollout, 20-40x the time at N >= 256). A row's cost follows the boxes that use
+    it, so the bound is generous: one box in 8. (One in 32 sent the local policy's fast
+    256-car crowd to the dense rollout: 98 ms a step against 13.5 ms, the same decisions;
+    benchmarks/crowd_episode.py.)
     """
-    return max(16, (world.n_agents + world.n_obstacles) // 32)
+    return max(16, (world.n_agents + world.n_obstacles) // 8)
 
 
 def pair_capacity(world: CarWorld) -> int:
