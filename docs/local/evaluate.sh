@@ -27,15 +27,18 @@ fi
 if [[ $part == scale || $part == all ]]; then
   # N cars and N obstacles at the 4A4O density (w = sqrt(N)/2), episodes of 300 w steps; the
   # goal policy's rows are docs/scale/goal_nN_planned.json (the same command, --policy goal).
-  for spec in "64 4.0 1200 8 none,mamps" "256 8.0 2400 4 none,mamps" "1024 16.0 4800 1 mamps"; do
+  for spec in "64 4.0 1200 8 none,mamps" "256 8.0 2400 1 none,mamps" "1024 16.0 4800 1 mamps"; do
     read -r n w steps episodes methods <<<"$spec"
-    suffix=$([[ $n == 1024 ]] && echo _e1 || echo "")
+    suffix=$([[ $n == 64 ]] && echo "" || echo _e1)
     $MAMPS evaluate --agents "$n" --obstacles "$n" --arena-half-width "$w" \
       --episode-steps "$steps" --policy local --methods "$methods" --episodes "$episodes" \
       --backup planned --json "$OUT/local_n${n}${suffix}.json" --force
   done
-  # the goal policy on the local policy's one start state at 1,024 (paired with its row)
-  $MAMPS evaluate --agents 1024 --obstacles 1024 --arena-half-width 16.0 --episode-steps 4800 \
-    --policy goal --methods mamps --episodes 1 --backup planned \
-    --json "$OUT/goal_n1024_e1.json" --force
+  # the goal policy on the local policy's one start state at 256 and 1,024 (paired rows)
+  for spec in "256 8.0 2400" "1024 16.0 4800"; do
+    read -r n w steps <<<"$spec"
+    $MAMPS evaluate --agents "$n" --obstacles "$n" --arena-half-width "$w" --episode-steps "$steps" \
+      --policy goal --methods mamps --episodes 1 --backup planned \
+      --json "$OUT/goal_n${n}_e1.json" --force
+  done
 fi
